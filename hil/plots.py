@@ -78,7 +78,10 @@ def write_plots(sc: Scenario, trace: dict[str, np.ndarray], out: Path,
 
 def _estimates_plot(sc: Scenario, series: dict[str, list[float]],
                     trace: dict[str, np.ndarray], out: Path, plt: Any) -> Path:
-    """Seed 001 fig. 4: estimates of load torque, flux linkage and resistance against truth."""
+    """Seed 001 fig. 4: estimates of load torque, flux linkage and resistance against truth;
+    for the SRM (seed 000) the five physical parameters against the plant's fundamental."""
+    if sc.motor.kind == "srm":
+        return _srm_estimates_plot(sc, series, out, plt)
     p = sc.plant_params()
     te = np.asarray(series["t"])
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(8, 7))
@@ -95,6 +98,26 @@ def _estimates_plot(sc: Scenario, series: dict[str, list[float]],
         ax.legend(loc="lower right")
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(f"{sc.name}: estimates against the plant's truth")
+    return _save(fig, out / "estimates.png", plt)
+
+
+def _srm_estimates_plot(sc: Scenario, series: dict[str, list[float]], out: Path,
+                        plt: Any) -> Path:
+    from hil.report import SRM_ESTIMATES, srm_truth
+
+    truth = srm_truth(sc)
+    te = np.asarray(series["t"])
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, sig in SRM_ESTIMATES.items():
+        if sig in series:
+            ax.plot(te, np.asarray(series[sig]) / truth[name] - 1.0, label=name)
+    ax.axhline(0.0, ls="--", color="k", lw=0.8)
+    ax.set_ylabel("estimate / truth - 1")
+    ax.set_xlabel("time [s]")
+    ax.legend(loc="upper right", ncol=5)
+    ax.grid(True, alpha=0.3)
+    fig.suptitle(f"{sc.name}: SRM estimates ({sc.controller.update_law}) against the "
+                 "plant's fundamental")
     return _save(fig, out / "estimates.png", plt)
 
 

@@ -117,13 +117,18 @@ def estimates(sc: Scenario, series: dict[str, list[float]],
 SRM_ESTIMATES = {"r": "R_hat", "c0": "C0_hat", "c1": "C1_hat", "J": "J_hat", "B": "B_hat"}
 
 
+def srm_truth(sc: Scenario) -> dict[str, float]:
+    """The plant's r, c0 = psi_s a0, c1 = a1 / a0, J, B (the controller model's fundamental)."""
+    p = sc.srm_params()
+    return {"r": p.r, "c0": p.psi_s * p.a0, "c1": p.a1 / p.a0, "J": p.j, "B": p.b}
+
+
 def _srm_estimates(sc: Scenario, series: dict[str, list[float]]) -> dict[str, Any]:
     """SRM adaptive laws: the physical parameters recovered from the estimated vector, against
     the plant's fundamental (c0 = psi_s a0, c1 = a1/a0), as published on the bus."""
     if not series or sc.controller.update_law == "known":
         return {}
-    p = sc.srm_params()
-    truth = {"r": p.r, "c0": p.psi_s * p.a0, "c1": p.a1 / p.a0, "J": p.j, "B": p.b}
+    truth = srm_truth(sc)
     e = sc.controller.model_error
     initial = {"r": truth["r"] * (1 + e), "c0": truth["c0"] * (1 - e),
                "c1": truth["c1"] * (1 - e / 2), "J": truth["J"] * (1 + e),
