@@ -44,8 +44,8 @@ from hil.transforms import abc_to_dq, dq_to_abc
 
 FINISHED, SAFE_STATE = 3, 2
 #: adaptation gains per SRM update law (relative rates; docs/srm.md has how they were chosen)
-DEFAULT_GAIN = {"lyapunov": 1e-7, "gradient": 10.0, "normalized_gradient": 10.0,
-                "least_squares": 10.0, "ls_forgetting": 10.0}
+DEFAULT_GAIN = {"lyapunov": 1e-6, "gradient": 2.0, "normalized_gradient": 1e4,
+                "least_squares": 1e5, "ls_forgetting": 1e5}
 RESET_FAULT = 1
 
 
@@ -131,7 +131,7 @@ class ControllerNode:
                 self.srm = SrmAdaptive(
                     model, c.update_law,
                     AdaptiveGains(k_a=c.lambda_p + c.lambda_w, k_w=c.lambda_p * c.lambda_w,
-                                  gamma=gain, k_i=c.k_i, i_max=c.i_max),
+                                  k_e0=c.k_e0, gamma=gain, k_i=c.k_i, i_max=c.i_max),
                     c.commutator, c.overlap_deg, v_max=scenario.plant.v_dc, dt=self.dt)
         advance = c.angle_advance_periods
         if advance is None:

@@ -241,6 +241,10 @@ class ControllerConfig:
     #: controller's model starts (0.2: r, J, B 20 % high, c0 20 % low, c1 10 % low)
     adapt_gain: float | None = None
     model_error: float = field(default=0.0, metadata={"min": -0.5, "max": 0.5})
+    #: SRM adaptive laws: gain on the integral of the speed error added to eq. 21 [1/s^3]
+    #: (not in the seed: it removes the steady speed error that a model mismatch leaves
+    #: under load; 0 is the law as printed). Below K_a K_w for stability.
+    k_e0: float = field(default=0.0, metadata=_nonneg())
     k_i: float = field(default=2000.0, metadata=_pos())
     lambda_p: float = field(default=40.0, metadata=_pos())
     lambda_w: float = field(default=40.0, metadata=_pos())
