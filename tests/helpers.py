@@ -19,15 +19,20 @@ def virtual_bus(channel: str) -> can.BusABC:
 
 def run_nodes(scenario: str, overrides: list[str], channel: str,
               intruder: Callable[[str], None] | None = None,
-              bus: Callable[[str], can.BusABC] = virtual_bus) -> tuple[Scenario, Any, Any]:
+              bus: Callable[[str], can.BusABC] = virtual_bus,
+              nodes: dict[str, Any] | None = None) -> tuple[Scenario, Any, Any]:
     """Emulator in this thread, controller in another, ``intruder(channel)`` in a third, each
-    on its own ``bus(channel)``; returns (scenario, emulator result, controller result)."""
+    on its own ``bus(channel)``; returns (scenario, emulator result, controller result).
+    ``nodes`` (if given) receives the controller node under "controller", to look inside."""
     sc = load_scenario(f"scenarios/{scenario}.toml", overrides)
     eb = bus(channel)
     cb = bus(channel)
     out: dict[str, Any] = {}
+    controller = ControllerNode(sc, cb)
+    if nodes is not None:
+        nodes["controller"] = controller
     try:
-        t = threading.Thread(target=lambda: out.setdefault("c", ControllerNode(sc, cb).run()))
+        t = threading.Thread(target=lambda: out.setdefault("c", controller.run()))
         t.start()
         it = None
         if intruder is not None:

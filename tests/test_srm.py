@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from controller.laws.srm import SrmModel, shares
 from controller.laws.srm_adaptive import (
+    LAWS,
+    SrmAdaptive,
     alpha_model,
     phase_terms,
     physical,
@@ -19,6 +21,7 @@ from controller.laws.srm_adaptive import (
     true_parameters,
 )
 from emulator.plant import srm
+from hil.report import estimates as report_estimates
 from hil.report import torque_ripple, tracking
 
 from .helpers import run_nodes
@@ -151,3 +154,87 @@ def test_load_test_rides_through_the_random_load() -> None:
     loaded = (t > 0.5) & (t < 0.75)
     assert e.trace["t_load"][loaded].mean() == pytest.approx(30.0, abs=3.0)
     assert (w[loaded] < 300).any(), "the load must actually pull the speed down"
+
+
+ADAPTIVE = ["controller.model_error=0.2", "controller.commutator=balanced"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("law", LAWS)
+def test_every_adaptive_law_tracks_the_trapezoid(law: str) -> None:
+    """On the full plant (harmonics the model lacks), from a 20 % wrong model."""
+    sc, e, c = run_srm([*ADAPTIVE, f"controller.update_law={law}"], f"srm-track-{law}")
+    assert e.exit_reason == "finished" and c.exit_reason == "finished"
+    tr = tracking(sc, e.trace)
+    assert tr["speed_rms_error_rpm"] < sc.criteria.speed_rms_error_rpm, tr
+    assert tr["speed_final_error_rpm"] < sc.criteria.speed_final_error_rpm, tr
+
+
+def _weighted_distance(law: SrmAdaptive, p: np.ndarray, truth: np.ndarray) -> float:
+    """|P - P_true| in the metric of the run's information matrix integral(xi xi' dt): the
+    directions the experiment excited (the others no law can find)."""
+    d = p - truth
+    return float(np.sqrt(d @ law.info @ d))
+
+
+@pytest.fixture(scope="module")
+def matched_runs() -> dict[str, tuple[Any, SrmAdaptive, dict[str, Any]]]:
+    """Each adaptive law on the plant that is the controller's model class (a2 = a3 = 0)."""
+    runs = {}
+    for law in LAWS:
+        nodes: dict[str, Any] = {}
+        sc, e, c = run_nodes("srm_trapezoid",
+                             [*ADAPTIVE, f"controller.update_law={law}", "motor.srm.matched=true"],
+                             f"srm-matched-{law}", nodes=nodes)
+        assert e.exit_reason == "finished" and c.exit_reason == "finished"
+        adaptive = nodes["controller"].srm
+        assert isinstance(adaptive, SrmAdaptive)
+        runs[law] = (sc, adaptive, report_estimates(sc, e.estimates_series, {}))
+    return runs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("law", LAWS)
+def test_estimates_move_toward_the_true_vector_on_the_matched_plant(
+        law: str, matched_runs: dict[str, tuple[Any, SrmAdaptive, dict[str, Any]]]) -> None:
+    sc, adaptive, _ = matched_runs[law]
+    truth = true_parameters(SrmModel.of(sc.srm_params()))
+    start = _weighted_distance(adaptive, adaptive.p0, truth)
+    end = _weighted_distance(adaptive, adaptive.p, truth)
+    # measured (1.1 s trapezoid): least squares ~20x closer, gradient and Lyapunov ~4x,
+    # normalized gradient ~2x
+    assert end < start / 1.5, (start, end)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("law", ["least_squares", "ls_forgetting"])
+def test_least_squares_finds_the_machine_on_the_matched_plant(
+        law: str, matched_runs: dict[str, tuple[Any, SrmAdaptive, dict[str, Any]]]) -> None:
+    """The published estimates (from the bus): r, c0, c1, J start 20/20/10/20 % off."""
+    _, _, est = matched_runs[law]
+    for name in ("r", "c0", "c1", "J"):
+        assert est[name]["rel_error"] < 0.5 * est[name]["initial_rel_error"], (name, est[name])
+
+
+@pytest.mark.slow
+def test_least_squares_converges_better_than_gradient(
+        matched_runs: dict[str, tuple[Any, SrmAdaptive, dict[str, Any]]]) -> None:
+    """Seed 000, section 4: "least squares converges better than gradient"."""
+    def distance(law: str) -> float:
+        sc, adaptive, _ = matched_runs[law]
+        return _weighted_distance(adaptive, adaptive.p,
+                                  true_parameters(SrmModel.of(sc.srm_params())))
+    assert distance("least_squares") < 0.5 * distance("gradient")
+
+
+def test_adaptive_run_plots_its_estimates(tmp_path: Any) -> None:
+    """The SRM estimates plot (five parameters against the fundamental); a regression: the
+    PMSM plot's signals were looked up for the SRM and the run ended in a KeyError."""
+    from hil.plots import write_plots
+
+    sc, e, _ = run_srm([*ADAPTIVE, "controller.update_law=least_squares", "run.duration_s=0.2"],
+                       "srm-plots")
+    assert e.estimates_series.get("t"), "the estimates came over the bus"
+    paths = write_plots(sc, e.trace, tmp_path, e.estimates_series)
+    assert (tmp_path / "estimates.png") in paths
+    assert (tmp_path / "estimates.png").stat().st_size > 10_000
