@@ -14,6 +14,7 @@ from controller.laws.srm import SrmModel, shares
 from controller.laws.srm_adaptive import (
     LAWS,
     SrmAdaptive,
+    StepTerms,
     alpha_model,
     phase_terms,
     physical,
@@ -119,6 +120,11 @@ def test_regressor_against_a_finite_difference_of_alpha() -> None:
         fd = (alpha_model(p, xs[4], xs[3], tuple(xs[:3]), m.n_r) - a0) / h
         analytic = float(p @ regressor(x[4], x[3], a0, tuple(x[:3]), u, m.n_r))
         assert analytic == pytest.approx(fd, rel=1e-3, abs=1e-3)
+        # the controller's vectorized P_f' f_j is the per-phase one
+        terms = phase_terms(x[4], x[3], tuple(x[:3]), m.n_r)
+        fast = StepTerms(x[4], x[3], a0, tuple(x[:3]), m.n_r).drift(pf)
+        assert fast == pytest.approx([float(pf @ f) for _, _, f, _ in terms], rel=1e-12,
+                                     abs=1e-9)
         x = x + 1e-4 * deriv(x, u)
     # and the physical parameters come back out of the vector
     got = physical(p)

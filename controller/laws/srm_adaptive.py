@@ -156,15 +156,44 @@ def phase_terms(theta: float, omega: float, i: tuple[float, float, float], n_r: 
     return out
 
 
+class StepTerms:
+    """What W and the control law need of one sample, computed once: G (3 x 4, row j = g_j),
+    a_j = n_r I_j s_j, and W1 (which does not depend on u). Then
+    W2(u) = sum_j a_j u_j g_j, P_f' f_j = -I_j (G_j P_f[:4] + n_r s_j omega G_j P_f[4:])."""
+
+    __slots__ = ("a", "g", "i", "n_r", "omega", "s", "w1")
+
+    def __init__(self, theta: float, omega: float, alpha: float,
+                 i: tuple[float, float, float], n_r: int) -> None:
+        th = n_r * theta - np.array([0.0, PHASE_SHIFT, 2.0 * PHASE_SHIFT])
+        c, s = np.cos(th), np.sin(th)
+        cur = np.asarray(i, dtype=float)
+        g = np.empty((3, 4))
+        g[:, 0] = 1.0
+        g[:, 1] = c
+        g[:, 2] = c * c
+        g[:, 3] = g[:, 2] * c
+        self.g = g
+        self.a = n_r * cur * s
+        self.i, self.s, self.n_r, self.omega = cur, s, n_r, omega
+        w1a = 0.5 * n_r * n_r * omega * float(cur * cur @ c)
+        # n_r sum_j I_j s_j f_j, f_j = -[I_j g_j, n_r I_j s_j omega g_j]
+        ai = self.a * cur
+        w1f = -np.concatenate([ai @ self.g, (ai * n_r * s * omega) @ self.g])
+        self.w1 = np.concatenate([[w1a, -alpha], w1f])
+
+    def regressor(self, u: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+        return np.concatenate([self.w1, (self.a * np.asarray(u, dtype=float)) @ self.g])
+
+    def drift(self, pf: np.ndarray) -> np.ndarray:
+        """P_f' f_j for the three phases."""
+        return -self.i * (self.g @ pf[:4] + self.n_r * self.s * self.omega * (self.g @ pf[4:]))
+
+
 def regressor(theta: float, omega: float, alpha: float, i: tuple[float, float, float],
               u: tuple[float, float, float], n_r: int) -> np.ndarray:
     """W = [W1 (10), W2 (4)] of dalpha/dt = P' W."""
-    terms = phase_terms(theta, omega, i, n_r)
-    w1a = 0.5 * n_r * n_r * omega * sum(ij * ij * math.cos(n_r * theta - k * PHASE_SHIFT)
-                                        for k, (ij, _, _, _) in enumerate(terms))
-    w1f = n_r * sum(ij * s * f for ij, s, f, _ in terms)
-    w2 = n_r * sum(ij * s * g * uk for (ij, s, _, g), uk in zip(terms, u, strict=True))
-    return np.concatenate([[w1a, -alpha], w1f, w2])
+    return StepTerms(theta, omega, alpha, i, n_r).regressor(u)
 
 
 def alpha_model(p: np.ndarray, theta: float, omega: float, i: tuple[float, float, float],
@@ -186,6 +215,19 @@ class _Filter:
     def step(self, u: np.ndarray, dt: float) -> None:
         self.dx = self.dx + dt * (u - self.k_a * self.dx - self.k_w * self.x)
         self.x = self.x + dt * self.dx
+
+
+class _ScalarFilter:
+    """:class:`_Filter` on one signal, in floats (no array overhead per step)."""
+
+    def __init__(self, g: AdaptiveGains) -> None:
+        self.k_a, self.k_w = g.k_a, g.k_w
+        self.x = 0.0
+        self.dx = 0.0
+
+    def step(self, u: float, dt: float) -> None:
+        self.dx += dt * (u - self.k_a * self.dx - self.k_w * self.x)
+        self.x += dt * self.dx
 
 
 @dataclass(frozen=True)
@@ -237,25 +279,25 @@ class SrmAdaptive:
         self.cov = np.diag(self.scale) * self.g.gamma
         self.cov0_trace = float(np.trace(self.cov))
         self.xi = _Filter(self.g, N_PARAMS)  # xi = H(s) W
-        self.speed_f = _Filter(self.g, 1)  # H(s) omega, for H(s) s^2 omega
-        self.deficit = _Filter(self.g, 1)  # H(s) (P_hat' W(u applied) - v_hat_K)
+        self.speed_f = _ScalarFilter(self.g)  # H(s) omega, for H(s) s^2 omega
+        self.deficit = _ScalarFilter(self.g)  # H(s) (P_hat' W(u applied) - v_hat_K)
         self.w_prev: float | None = None
         self.alpha = 0.0
         self.t_d = 0.0
         self.integral = 0.0
         self.prev: tuple[np.ndarray, float, float, float, tuple[float, float, float]] | None = None
         self.ez_ms = 0.0  # running mean square of e_z
-        self.info = np.zeros((N_PARAMS, N_PARAMS))  # integral of xi xi' dt
+        self._info = np.zeros((N_PARAMS, N_PARAMS))  # integral of xi xi' dt (see info)
+        self._xi_rows: list[np.ndarray] = []
         self.fitted = self.m  # physical estimates: project(p, info), every project_every
         self.updates = 0
         self.linearized = 0  # steps where eq. 35 ran unsaturated
         self.steps = 0
 
-    def model_torque(self, theta: float, i: tuple[float, float, float]) -> float:
-        """T_e of the estimated model from the measured currents: J_hat P_hat_w1 f_w1."""
-        fw1 = 0.5 * self.m.n_r * sum(i[k] ** 2 * math.sin(self.m.n_r * theta - k * PHASE_SHIFT)
-                                     for k in range(3))
-        return self.j_hat() * float(self.p[0]) * fw1
+    def model_torque(self, terms: StepTerms) -> float:
+        """T_e of the estimated model from the measured currents: J_hat P_hat_w1 f_w1, with
+        f_w1 = n_r / 2 sum_j I_j^2 s_j."""
+        return self.j_hat() * float(self.p[0]) * 0.5 * float(terms.a @ terms.i)
 
     # ------------------------------------------------------------------ control step
     def update(self, theta: float, omega: float, i: tuple[float, float, float],
@@ -267,13 +309,13 @@ class SrmAdaptive:
             a = 1.0 - math.exp(-2.0 * math.pi * g.alpha_filter_hz * dt)
             self.alpha += a * ((omega - self.w_prev) / dt - self.alpha)
         self.w_prev = omega
+        terms = StepTerms(theta, omega, self.alpha, i, m.n_r)
         # adapt with the regressor of the last step (its input u is known now)
         if self.prev is not None:
             w0, e0, de0, deficit0, u0 = self.prev
             # the period's regressor: the mean of its ends, the held input at both (W moves
             # by several percent within a period near commutation)
-            w1 = regressor(theta, omega, self.alpha, i, u0, m.n_r)
-            self._adapt(0.5 * (w0 + w1), e0, de0, deficit0, omega)
+            self._adapt(0.5 * (w0 + terms.regressor(u0)), e0, de0, deficit0, omega)
         e = omega - w_ref[0]
         de = self.alpha - w_ref[1]
         v_k = w_ref[2] - g.k_a * de - g.k_w * e  # eq. 21
@@ -284,30 +326,29 @@ class SrmAdaptive:
         # The torque the commutator shares out (eqs. 10-14, 38-39): what the model produces
         # now plus what v_K asks for over the next 1/K_a. It follows the linearizing law
         # instead of a separate speed PI that would wind up against it.
-        t_d = self.model_torque(theta, i) + self.j_hat() * v_cmd / g.k_a
+        t_d = self.model_torque(terms) + self.j_hat() * v_cmd / g.k_a
         self.t_d = t_d
         s, ds = shares(theta, t_d, m, self.commutator, self.overlap)
         sel = max(range(3), key=lambda k: s[k])
-        pw1 = self.p[0]
-        pf = self.p[2:10] / pw1
-        pg = self.p[10:14] / pw1
-        terms = phase_terms(theta, omega, i, m.n_r)
+        pw1 = float(self.p[0])
+        drift = (terms.drift(self.p[2:10] / pw1)).tolist()
+        gain = (terms.g @ self.p[10:14] / pw1).tolist()  # P_g' g_j
+        cur = (i[0], i[1], i[2])
         u = [0.0, 0.0, 0.0]
         for k in range(3):
             if k == sel:
                 continue
-            ij, sj, fj, gj = terms[k]
             th = m.n_r * theta - k * PHASE_SHIFT
             dl = abs(m.dl(th))
             i_ref = min(math.sqrt(2.0 * s[k] * abs(t_d) / dl), g.i_max) if s[k] > 0 and dl > 1e-6 \
                 else 0.0
             di_ref = i_ref * 0.5 * ds[k] / s[k] if s[k] > 1e-9 else 0.0
-            v = di_ref * omega - g.k_i * (ij - i_ref)  # eqs. 38-39 (eq. 9 when no ramp)
-            u[k] = (v - float(pf @ fj)) / max(float(pg @ gj), 1e-9)  # eqs. 36-37
+            v = di_ref * omega - g.k_i * (cur[k] - i_ref)  # eqs. 38-39 (eq. 9 when no ramp)
+            u[k] = (v - drift[k]) / max(gain[k], 1e-9)  # eqs. 36-37
             # eq. 35 must compensate what these phases will really get
             u[k] = max(-self.v_max, min(self.v_max, u[k]))
-        ij, sj, fj, gj = terms[sel]
-        denom = m.n_r * float(self.p[10:14] @ gj) * ij * sj
+        ij = cur[sel]
+        denom = float(terms.a[sel]) * gain[sel] * pw1  # n_r P2' g_K I_K sin theta_K
         linearized = not (abs(denom) < 1e-9 or ij < g.i_min)
         if not linearized:
             # no current in the selected phase yet: the linearization is singular (A(x), eq.
@@ -316,17 +357,17 @@ class SrmAdaptive:
             dl = abs(m.dl(th))
             i_ref = min(math.sqrt(2.0 * s[sel] * abs(t_d) / dl), g.i_max) if dl > 1e-6 else 0.0
             v = -g.k_i * (ij - i_ref)
-            u[sel] = (v - float(pf @ fj)) / max(float(pg @ gj), 1e-9)
+            u[sel] = (v - drift[sel]) / max(gain[sel], 1e-9)
         else:
             others = (0.0 if sel == 0 else u[0], 0.0 if sel == 1 else u[1],
                       0.0 if sel == 2 else u[2])
-            w_partial = regressor(theta, omega, self.alpha, i, others, m.n_r)
+            w_partial = terms.regressor(others)
             u[sel] = (v_cmd - float(self.p @ w_partial)) / denom  # eq. 35
         clipped = [max(-self.v_max, min(self.v_max, x)) for x in u]
         if linearized and clipped == u:
             self.linearized += 1
         applied = (clipped[0], clipped[1], clipped[2])
-        w = regressor(theta, omega, self.alpha, i, applied, m.n_r)
+        w = terms.regressor(applied)
         # what the law could not realize (voltage limit, current-mode fallback): the part of
         # the tracking error that P~ does not explain (eq. 23 holds for e - H(deficit))
         deficit = float(self.p @ w) - v_k
@@ -341,10 +382,10 @@ class SrmAdaptive:
         exactly that is e + H(P_hat' W) - P_hat' xi, and it stays P~' xi when the law
         saturates or falls back to current control."""
         g, dt = self.g, self.dt
-        self.deficit.step(np.array([deficit]), dt)
+        self.deficit.step(deficit, dt)
         self.xi.step(w, dt)
-        self.speed_f.step(np.array([omega]), dt)
-        y = omega - g.k_a * float(self.speed_f.dx[0]) - g.k_w * float(self.speed_f.x[0])
+        self.speed_f.step(omega, dt)
+        y = omega - g.k_a * self.speed_f.dx - g.k_w * self.speed_f.x
         ez = y - float(self.p @ self.xi.x)
         # bounded influence: a load step (not in the model, an impulse in dalpha/dt) drives
         # e_z far past its running rms; clip there so one such event cannot throw P_hat away
@@ -354,8 +395,8 @@ class SrmAdaptive:
         if self.steps * dt < g.settle_s:
             return
         if self.law == "lyapunov":
-            e_p = e - float(self.deficit.x[0])
-            de_p = de - float(self.deficit.dx[0])
+            e_p = e - self.deficit.x
+            de_p = de - self.deficit.dx
             dp = g.gamma * self.scale * (de_p + g.k_b * e_p) * w
         else:
             xi = self.xi.x
@@ -379,11 +420,25 @@ class SrmAdaptive:
                 self.cov -= np.outer(rx, rx) * (dt / (norm + dt * float(xi @ rx)))
                 dp = ez * (self.cov @ xi) / norm
         self.p = np.clip(self.p + dt * dp, self.lo, self.hi)
-        self.info += dt * np.outer(self.xi.x, self.xi.x)
+        self._xi_rows.append(self.xi.x)  # xi.x is a fresh array each step
         self.updates += 1
         if self.updates % g.project_every == 0:
+            self._fold_info()
             self.fitted = project(self.p, self.info, self.fitted, self.m,
                                   math.sqrt(self.ez_ms))
+
+    def _fold_info(self) -> None:
+        """info += dt sum xi xi' over the buffered steps (one matrix product per batch)."""
+        if self._xi_rows:
+            rows = np.asarray(self._xi_rows)
+            self._info += self.dt * (rows.T @ rows)
+            self._xi_rows.clear()
+
+    @property
+    def info(self) -> np.ndarray:
+        """The information matrix integral(xi xi' dt) so far."""
+        self._fold_info()
+        return self._info
 
     @property
     def estimates(self) -> dict[str, float]:
