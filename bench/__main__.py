@@ -61,6 +61,43 @@ def plant_srm_us(periods: int) -> float:
     return float(srm.benchmark_step_us(periods))
 
 
+def srm_law_us(law: str, periods: int) -> float:
+    """CPU per control period of the SRM controller's law stage (no bus): ``known`` or an
+    adaptive update law, closed around the plant on the trapezoid, the plant not counted."""
+    import math
+
+    from controller.laws.srm import SrmControl, SrmGains, SrmModel
+    from controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
+    from controller.references import SpeedReference
+    from emulator.plant import srm
+    from hil.scenario import ReferenceConfig
+
+    p = srm.SrmParams()
+    m = SrmModel.of(p)
+    m = SrmModel(m.n_r, m.r * 1.2, m.c0 * 0.8, m.c1 * 0.9, m.j * 1.2, m.b * 1.2)
+    dt = 1e-4
+    ctrl: SrmControl | SrmAdaptive
+    if law == "known":
+        ctrl = SrmControl(m, SrmGains(2000.0, 40.0, 40.0, 60.0), "balanced", 60.0, 200.0, dt)
+    else:
+        ctrl = SrmAdaptive(m, law, AdaptiveGains(gamma=1e5, k_e0=2e4, i_max=60.0), "balanced",
+                           60.0, 200.0, dt)
+    ref = SpeedReference(ReferenceConfig(kind="trapezoid", speed_rpm=300.0, start_s=0.05,
+                                         ramp_s=0.3, hold_s=0.3))
+    step = srm.make_stepper(p, dt, 2)
+    x: srm.State = (0.0, 0.0, 0.0, 0.0, 0.0)
+    spent = 0
+    for k in range(periods):
+        t0 = time.perf_counter_ns()
+        u = ctrl.update(x[4], x[3], (x[0], x[1], x[2]), ref((k % 10_000) * dt))
+        spent += time.perf_counter_ns() - t0
+        u = tuple(max(-200.0, min(200.0, v)) for v in u)
+        x = step(x, (u[0], u[1], u[2], 5.0))
+        if not all(math.isfinite(v) for v in x):
+            raise RuntimeError("the SRM law benchmark diverged")
+    return spent / periods / 1e3
+
+
 def gem_pmsm_us(periods: int) -> float | None:
     """gym-electric-motor's PMSM environment step at the same period and parameters."""
     try:
@@ -179,6 +216,10 @@ def run_all(quick: bool) -> dict[str, Any]:
                                   "gem_pmsm": gem_s["median"] if gem_s else None}
     res["plant_detail"] = {"pmsm": pm, "gem_pmsm": gem_s}
     res["plant_speedup_vs_gem"] = gem_s["median"] / pm["median"] if gem_s else None
+    law_periods = 3_000 if quick else 10_000
+    res["srm_law_us_per_period"] = {
+        law: repeat(lambda law=law: srm_law_us(law, law_periods), reps)["median"]
+        for law in ("known", "least_squares", "lyapunov")}
 
     dur = 0.2 if quick else 1.0
     n_echo = int(dur / 1e-4)
@@ -310,6 +351,10 @@ def tables(res: dict[str, Any]) -> str:
         f"| drive-hil SRM (RK4, 2 substeps, diode clamp) | {_fmt(pu['srm'])} |",
         f"| gym-electric-motor Cont-CC-PMSM-v0 step | {_fmt(pu['gem_pmsm'])} |",
         f"| **speed-up against gym-electric-motor** | **{_fmt(res['plant_speedup_vs_gem'])}x** |",
+        "",
+        "| SRM controller law stage, wall time per 0.1 ms period (no bus) | us |",
+        "|---|---|",
+        *(f"| {law} | {_fmt(v)} |" for law, v in res.get("srm_law_us_per_period", {}).items()),
         "",
         f"| loop over {res['loop_detail']['bus']} (private namespace) | cycles/s |",
         "|---|---|",
