@@ -239,7 +239,7 @@ class ControllerConfig:
         "known", "lyapunov", "gradient", "normalized_gradient", "least_squares", "ls_forgetting"))
     #: SRM adaptive laws: the adaptation gain (absent: the law's default) and how wrong the
     #: controller's model starts (0.2: r, J, B 20 % high, c0 20 % low, c1 10 % low)
-    adapt_gain: float | None = None
+    adapt_gain: float | None = field(default=None, metadata=_nonneg())
     model_error: float = field(default=0.0, metadata={"min": -0.5, "max": 0.5})
     #: SRM adaptive laws: gain on the integral of the speed error added to eq. 21 [1/s^3]
     #: (not in the seed: it removes the steady speed error that a model mismatch leaves
@@ -431,6 +431,13 @@ def _cross_check(sc: Scenario) -> None:
     suffix = Path(r.log_file).suffix.lower()
     if suffix not in (".blf", ".asc", ".log", ".mf4", ".csv", ".trc"):
         raise ConfigError(f"run.log_file: unsupported log format {suffix!r} (blf, asc, log, mf4)")
+    c = sc.controller
+    k_a, k_w = c.lambda_p + c.lambda_w, c.lambda_p * c.lambda_w
+    if c.k_e0 >= k_a * k_w:
+        # s^3 + K_a s^2 + K_w s + K_e0 is stable only for K_e0 < K_a K_w (Routh)
+        raise ConfigError(f"controller.k_e0 = {c.k_e0:g} makes the SRM speed loop unstable: "
+                          f"it must stay below (lambda_p + lambda_w) lambda_p lambda_w = "
+                          f"{k_a * k_w:g}")
     sc.plant_params()
     sc.controller_model()
     sc.srm_params()
