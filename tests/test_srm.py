@@ -166,10 +166,12 @@ ADAPTIVE = ["controller.model_error=0.2", "controller.commutator=balanced"]
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("commutator", ["simple", "balanced"])
 @pytest.mark.parametrize("law", LAWS)
-def test_every_adaptive_law_tracks_the_trapezoid(law: str) -> None:
+def test_every_adaptive_law_tracks_the_trapezoid(law: str, commutator: str) -> None:
     """On the full plant (harmonics the model lacks), from a 20 % wrong model."""
-    sc, e, c = run_srm([*ADAPTIVE, f"controller.update_law={law}"], f"srm-track-{law}")
+    sc, e, c = run_srm([*ADAPTIVE, f"controller.update_law={law}",
+                        f"controller.commutator={commutator}"], f"srm-track-{law}-{commutator}")
     assert e.exit_reason == "finished" and c.exit_reason == "finished"
     tr = tracking(sc, e.trace)
     assert tr["speed_rms_error_rpm"] < sc.criteria.speed_rms_error_rpm, tr
