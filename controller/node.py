@@ -131,7 +131,8 @@ class ControllerNode:
                 self.srm = SrmAdaptive(
                     model, c.update_law,
                     AdaptiveGains(k_a=c.lambda_p + c.lambda_w, k_w=c.lambda_p * c.lambda_w,
-                                  k_e0=c.k_e0, gamma=gain, k_i=c.k_i, i_max=c.i_max),
+                                  k_e0=c.k_e0, gamma=gain, forgetting=c.forgetting, k_i=c.k_i,
+                                  i_max=c.i_max),
                     c.commutator, c.overlap_deg, v_max=scenario.plant.v_dc, dt=self.dt)
         advance = c.angle_advance_periods
         if advance is None:

@@ -245,6 +245,8 @@ class ControllerConfig:
     #: (not in the seed: it removes the steady speed error that a model mismatch leaves
     #: under load; 0 is the law as printed). Below K_a K_w for stability.
     k_e0: float = field(default=0.0, metadata=_nonneg())
+    #: SRM ls_forgetting: the forgetting factor lambda of eq. 34 [1/s]
+    forgetting: float = field(default=0.5, metadata=_nonneg())
     k_i: float = field(default=2000.0, metadata=_pos())
     lambda_p: float = field(default=40.0, metadata=_pos())
     lambda_w: float = field(default=40.0, metadata=_pos())
