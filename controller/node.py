@@ -35,6 +35,7 @@ from controller.laws.pmsm_mras import (
 from controller.laws.srm import SrmControl, SrmGains, SrmModel
 from controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
 from controller.references import SpeedReference
+from hil.bus import set_receive_filters
 from hil.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus
 from hil.faults import WireFaults, register_ids
 from hil.protocol import Protocol, seq_delta
@@ -242,6 +243,9 @@ class ControllerNode:
     # ------------------------------------------------------------------ the loop
     def run(self) -> ControllerResult:
         proto, bus, clock, law, sc = self.proto, self.bus, self.clock, self.law, self.sc
+        if sc.run.receive_filters:
+            set_receive_filters(bus, (proto.encoder.frame_id, proto.currents.frame_id,
+                                      proto.status.frame_id))
         n_p = self.model.n_p
         enc_id, cur_id, st_id = (proto.encoder.frame_id, proto.currents.frame_id,
                                  proto.status.frame_id)

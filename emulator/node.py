@@ -35,6 +35,7 @@ import numpy as np
 
 from emulator.adapters import make_adapter
 from emulator.load import LoadProfile
+from hil.bus import set_receive_filters
 from hil.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus
 from hil.faults import WireFaults, register_ids
 from hil.protocol import SEQ_MODULO, Protocol, seq_delta
@@ -424,6 +425,8 @@ class EmulatorNode:
 
     def run(self) -> EmulatorResult:
         sc, clock = self.sc, self.clock
+        if sc.run.receive_filters:
+            set_receive_filters(self.bus, (self.cmd_id, self.req_id, self.est_id))
         x = self.plant.initial()
         self.wall0 = clock.now_ns()
         self.cpu0 = time.process_time()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import ipaddress
 import socket
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -205,3 +206,10 @@ def open_bus(spec: str | BusSpec, *, lan: bool = False, **extra: Any) -> can.Bus
         return can.Bus(interface=bs.interface, channel=bs.channel, **kwargs)
     except (can.CanError, OSError, ImportError, TypeError, ValueError) as exc:
         raise BusSpecError(f"cannot open bus {bs}: {exc}") from exc
+
+
+def set_receive_filters(bus: can.BusABC, frame_ids: Iterable[int]) -> None:
+    """Receive only these standard IDs (``run.receive_filters``): kernel CAN_RAW_FILTER on
+    socketcan, python-can's own filtering after reception elsewhere."""
+    bus.set_filters([{"can_id": fid, "can_mask": 0x7FF, "extended": False}
+                     for fid in sorted(set(frame_ids))])

@@ -104,6 +104,11 @@ class RunConfig:
     spin_us: float = field(default=0.0, metadata={"min": 0.0, "max": 10000.0})
     log_file: str = "frames.blf"
     seed: int = 1
+    #: each node asks the bus for its own axis's frames only (python-can ``set_filters``).
+    #: On socketcan the kernel applies them: other axes' and unknown frames never reach
+    #: Python, so per-axis cost stays flat, and they are not counted. Elsewhere python-can
+    #: filters after receiving (same counts, no saving).
+    receive_filters: bool = False
 
 
 @dataclass(frozen=True)

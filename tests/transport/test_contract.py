@@ -125,3 +125,33 @@ def test_bad_frames_are_counted_and_the_run_goes_on(bus_spec: str) -> None:
         assert getattr(e.rx_counters, reason) == n, reason
     assert e.e2e["VoltageCommand"]["WRONGCRC"] == injected["wrong_crc"]
     assert c is not None and c.rx_rejected["unknown_id"] == injected["unknown_id"]
+
+
+def test_receive_filters_keep_other_frames_out_of_the_nodes(bus_spec: str) -> None:
+    """run.receive_filters: other axes' and unknown frames never reach the nodes (on
+    socketcan the kernel drops them); frames on the node's own IDs still arrive and count."""
+    cmd = Protocol(0).command
+    other_axis = Protocol(3)
+
+    def intruder(spec: str) -> None:
+        bus = open_bus(spec)
+        try:
+            time.sleep(0.05)
+            for _ in range(5):
+                bus.send(can.Message(arbitration_id=0x555, data=b"\x01" * 8, is_extended_id=False))
+                for codec in (other_axis.command, other_axis.encoder):
+                    bus.send(can.Message(arbitration_id=codec.frame_id, data=bytes(8),
+                                         is_extended_id=False))
+                bad = cmd.pack(0, 0, 1.0, 1.0, 1.0, 1)
+                bad[5] ^= 0x40
+                bus.send(can.Message(arbitration_id=cmd.frame_id, data=bad, is_extended_id=False))
+                time.sleep(0.005)
+        finally:
+            bus.shutdown()
+
+    e, c = _run_nodes(bus_spec, ["run.duration_s=0.2", "run.receive_filters=true"], intruder)
+    assert e.exit_reason == "finished" and e.commands_lost == 0
+    assert e.rx_counters.unknown_id == 0 and e.rx_counters.other_axis == 0
+    assert e.rx_counters.wrong_crc == 5  # its own ID: still seen, still counted
+    assert c is not None and c.exit_reason == "finished"
+    assert c.rx_rejected["unknown_id"] == 0 and c.rx_rejected["other_axis"] == 0
