@@ -158,7 +158,8 @@ def lockstep(spec: str, duration_s: float, extra: list[str] | None = None) -> di
             "latency_us": rep["latency_us"]}
 
 
-def axes_run(spec: str, n_axes: int, duration_s: float) -> dict[str, float]:
+def axes_run(spec: str, n_axes: int, duration_s: float,
+             extra: list[str] | None = None) -> dict[str, float]:
     """n_axes emulator/controller pairs on one bus, each pair on its own node id."""
     procs = []
     with tempfile.TemporaryDirectory() as d:
@@ -166,24 +167,52 @@ def axes_run(spec: str, n_axes: int, duration_s: float) -> dict[str, float]:
             out = Path(d) / f"a{axis}"
             common = ["scenarios/pmsm_seed.toml", "--bus", spec, "--out", str(out), "--set",
                       f"run.axis={axis}", "--set", f"run.duration_s={duration_s}"]
+            for s in extra or []:
+                common += ["--set", s]
             procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", "controller",
                                            *common], cwd=ROOT))
             procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", "emulator",
                                            *common], cwd=ROOT))
         for p in procs:
             p.wait(timeout=900)
-        rates, cpu, frames = [], 0.0, 0
+        rates, cpu, frames, seen, cycles = [], 0.0, 0, 0, 0
         for axis in range(n_axes):
             emu = json.loads((Path(d) / f"a{axis}" / "emulator.json").read_text())
             ctrl = json.loads((Path(d) / f"a{axis}" / "controller.json").read_text())
             rates.append(emu["cycles"] / emu["wall_time_s"])
             cpu += emu["cpu_s"] + ctrl["cpu_s"]  # the nodes' own loops, start-up excluded
             frames += emu["frames"]["tx"] + emu["frames"]["rx"]
+            seen += emu["frames"]["rx"] + ctrl["frames"]["rx"]  # reached Python, own aside
+            cycles += emu["cycles"]
     sim = duration_s * n_axes
     # bits on a 1 Mbit/s bus at the loop's own rate: 3 frames of ~125 bits per cycle per axis
     bus_load = sum(rates) * 3 * 125 / 1e6
     return {"cycles_per_s_per_axis": statistics.median(rates),
-            "cpu_s_per_axis_s": cpu / sim, "bus_load": bus_load, "frames": frames}
+            "cpu_s_per_axis_s": cpu / sim, "bus_load": bus_load, "frames": frames,
+            "frames_in_per_node_cycle": seen / (2 * cycles) if cycles else None}
+
+
+def axes_only(spec: str, duration_s: float) -> dict[str, Any]:
+    """Section 4 alone on any bus, with and without ``run.receive_filters`` (``--axes-only``;
+    for socketcan inside the VM, where only the frame counts mean something, not the times)."""
+    res: dict[str, Any] = {"machine": machine(), "bus": spec, "duration_s": duration_s}
+    for label, extra in (("unfiltered", []), ("receive_filters", ["run.receive_filters=true"])):
+        res[label] = {str(n): axes_run(spec, n, duration_s, extra) for n in (1, 2, 4, 8)}
+    return res
+
+
+def axes_table(res: dict[str, Any]) -> str:
+    lines = [f"Axes on {res['bus']} ({res['machine']['date']}), {res['duration_s']} s each:",
+             "",
+             "| axes | frames reaching a node per cycle: unfiltered / receive_filters | "
+             "CPU s per simulated axis-s: unfiltered / receive_filters |",
+             "|---|---|---|"]
+    for n in ("1", "2", "4", "8"):
+        u, f = res["unfiltered"][n], res["receive_filters"][n]
+        lines.append(f"| {n} | {u['frames_in_per_node_cycle']:.2f} / "
+                     f"{f['frames_in_per_node_cycle']:.2f} | {u['cpu_s_per_axis_s']:.2f} / "
+                     f"{f['cpu_s_per_axis_s']:.2f} |")
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------------- report
@@ -418,7 +447,18 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="a short run (under two minutes)")
     ap.add_argument("--name", default="latest", help="results file name (default latest)")
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/performance.md")
+    ap.add_argument("--axes-only", metavar="SPEC",
+                    help="only section 4 on this bus, with and without run.receive_filters "
+                         "(writes results/axes_<interface>.json)")
+    ap.add_argument("--axes-duration", type=float, default=0.05, metavar="S")
     args = ap.parse_args()
+    if args.axes_only and not args.axes_only.startswith("udp_multicast"):
+        res = axes_only(args.axes_only, args.axes_duration)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        name = args.axes_only.split(":", 1)[0]
+        (RESULTS / f"axes_{name}.json").write_text(json.dumps(res, indent=2) + "\n")
+        print(axes_table(res))
+        return 0
     from hil.bus import check_multicast_confined
     from hil.errors import LeakRefused
 
@@ -431,6 +471,12 @@ def main() -> int:
         env = {**os.environ, netns.ENV_MARK: "1"}
         cmd = [*netns.unshare_argv(), sys.executable, "-m", "bench", *sys.argv[1:]]
         return subprocess.call(cmd, env=env, cwd=ROOT)
+    if args.axes_only:
+        res = axes_only(args.axes_only, args.axes_duration)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / "axes_udp_multicast.json").write_text(json.dumps(res, indent=2) + "\n")
+        print(axes_table(res))
+        return 0
     res = run_all(args.quick)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{args.name}.json").write_text(json.dumps(res, indent=2) + "\n")
