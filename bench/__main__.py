@@ -5,6 +5,9 @@ one launch next to its baseline, so ratios hold on a noisy machine. Results go t
 ``bench/results/NAME.json`` (default ``latest``) and the generated tables into
 ``docs/performance.md`` between its bench markers. udp_multicast sections run inside a
 private network namespace: the command re-runs itself there (as ``drive-hil run`` does).
+``--axes-only SPEC`` runs section 4 alone on any bus, with and without
+``run.receive_filters`` (``drive-hil vm -- python -m bench --axes-only socketcan:vcan0``),
+into ``bench/results/axes_<interface>.json``.
 """
 
 from __future__ import annotations
