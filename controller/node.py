@@ -103,6 +103,8 @@ class ControllerNode:
         self.bus = bus
         self.clock = clock or MonotonicClock()
         self.proto = Protocol(scenario.run.axis)
+        if scenario.run.receive_filters:  # as early as the node knows its IDs
+            set_receive_filters(bus, self.proto.controller_rx_ids())
         self.model = scenario.controller_model()
         c = scenario.controller
         self.dt = scenario.run.control_period_s
@@ -243,9 +245,6 @@ class ControllerNode:
     # ------------------------------------------------------------------ the loop
     def run(self) -> ControllerResult:
         proto, bus, clock, law, sc = self.proto, self.bus, self.clock, self.law, self.sc
-        if sc.run.receive_filters:
-            set_receive_filters(bus, (proto.encoder.frame_id, proto.currents.frame_id,
-                                      proto.status.frame_id))
         n_p = self.model.n_p
         enc_id, cur_id, st_id = (proto.encoder.frame_id, proto.currents.frame_id,
                                  proto.status.frame_id)

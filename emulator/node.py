@@ -180,6 +180,8 @@ class EmulatorNode:
         self.cmd_id = p.command.frame_id
         self.est_id = p.estimates.frame_id
         self.req_id = p.request.frame_id
+        if scenario.run.receive_filters:  # as early as the node knows its IDs
+            set_receive_filters(bus, p.emulator_rx_ids())
         self.e2e = {n: E2EReceiver(max_delta_counter=3)
                     for n in (p.COMMAND, p.ESTIMATES, p.REQUEST)}
         self.rx = RxCounters()
@@ -425,8 +427,6 @@ class EmulatorNode:
 
     def run(self) -> EmulatorResult:
         sc, clock = self.sc, self.clock
-        if sc.run.receive_filters:
-            set_receive_filters(self.bus, (self.cmd_id, self.req_id, self.est_id))
         x = self.plant.initial()
         self.wall0 = clock.now_ns()
         self.cpu0 = time.process_time()

@@ -208,8 +208,15 @@ def open_bus(spec: str | BusSpec, *, lan: bool = False, **extra: Any) -> can.Bus
         raise BusSpecError(f"cannot open bus {bs}: {exc}") from exc
 
 
+def receive_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilter]:
+    """python-can filters passing exactly these standard IDs."""
+    return [{"can_id": fid, "can_mask": 0x7FF, "extended": False}
+            for fid in sorted(set(frame_ids))]
+
+
 def set_receive_filters(bus: can.BusABC, frame_ids: Iterable[int]) -> None:
     """Receive only these standard IDs (``run.receive_filters``): kernel CAN_RAW_FILTER on
-    socketcan, python-can's own filtering after reception elsewhere."""
-    bus.set_filters([{"can_id": fid, "can_mask": 0x7FF, "extended": False}
-                     for fid in sorted(set(frame_ids))])
+    socketcan, python-can's own filtering after reception elsewhere. Frames queued before
+    the call are still delivered: open the bus with ``can_filters=receive_filters(...)`` to
+    have them from the first frame (the node processes do)."""
+    bus.set_filters(receive_filters(frame_ids))

@@ -320,6 +320,14 @@ class Protocol:
         self.estimates = self.mux_codecs[self.ESTIMATES]
         self.request = self.codecs[self.REQUEST]
 
+    def emulator_rx_ids(self) -> tuple[int, ...]:
+        """What an emulator of this axis receives (``run.receive_filters``)."""
+        return (self.command.frame_id, self.request.frame_id, self.estimates.frame_id)
+
+    def controller_rx_ids(self) -> tuple[int, ...]:
+        """What a controller of this axis receives (``run.receive_filters``)."""
+        return (self.encoder.frame_id, self.currents.frame_id, self.status.frame_id)
+
     def all_axes_ids(self) -> set[int]:
         return {m.frame_id | a for m in self.db.messages for a in range(MAX_AXES)}
 

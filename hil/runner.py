@@ -21,8 +21,9 @@ import can
 import numpy as np
 
 from hil import netns
-from hil.bus import BusSpec, check_multicast_confined, open_bus
+from hil.bus import BusSpec, check_multicast_confined, open_bus, receive_filters
 from hil.errors import BusSpecError, LeakRefused
+from hil.protocol import Protocol
 from hil.scenario import Scenario
 
 EMULATOR_JSON = "emulator.json"
@@ -59,12 +60,22 @@ def write_log(frames: list[tuple[float, int, bytes, bool]], path: Path, channel:
 # ----------------------------------------------------------------------------- node processes
 
 
+def _filters(sc: Scenario, role: str) -> dict[str, Any]:
+    """``run.receive_filters``: the bus opens with the node's filters, so that no foreign
+    frame is queued before the node exists."""
+    if not sc.run.receive_filters:
+        return {}
+    p = Protocol(sc.run.axis)
+    ids = p.emulator_rx_ids() if role == "emulator" else p.controller_rx_ids()
+    return {"can_filters": receive_filters(ids)}
+
+
 def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
                          progress: bool, standalone: bool = False) -> int:
     from emulator.node import EmulatorNode
 
     out.mkdir(parents=True, exist_ok=True)
-    bus = open_bus(spec, lan=lan)
+    bus = open_bus(spec, lan=lan, **_filters(sc, "emulator"))
     try:
         result = EmulatorNode(sc, bus, progress=progress).run()
     finally:
@@ -94,7 +105,7 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
     from controller.node import ControllerNode
 
     out.mkdir(parents=True, exist_ok=True)
-    bus = open_bus(spec, lan=lan)
+    bus = open_bus(spec, lan=lan, **_filters(sc, "controller"))
     try:
         result = ControllerNode(sc, bus).run()
     finally:

@@ -28,7 +28,9 @@ def run_nodes(scenario: str, overrides: list[str], channel: str,
     eb = bus(channel)
     cb = bus(channel)
     out: dict[str, Any] = {}
+    # both nodes are built (and have set their receive filters) before any frame flies
     controller = ControllerNode(sc, cb)
+    emulator = EmulatorNode(sc, eb)
     if nodes is not None:
         nodes["controller"] = controller
     try:
@@ -38,7 +40,7 @@ def run_nodes(scenario: str, overrides: list[str], channel: str,
         if intruder is not None:
             it = threading.Thread(target=intruder, args=(channel,), daemon=True)
             it.start()
-        e = EmulatorNode(sc, eb).run()
+        e = emulator.run()
         t.join(timeout=120)
         if it is not None:
             it.join(timeout=30)
