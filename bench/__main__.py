@@ -180,8 +180,12 @@ def axes_run(spec: str, n_axes: int, duration_s: float,
             p.wait(timeout=900)
         rates, cpu, frames, seen, cycles = [], 0.0, 0, 0, 0
         for axis in range(n_axes):
-            emu = json.loads((Path(d) / f"a{axis}" / "emulator.json").read_text())
-            ctrl = json.loads((Path(d) / f"a{axis}" / "controller.json").read_text())
+            paths = [Path(d) / f"a{axis}" / f"{role}.json" for role in ("emulator", "controller")]
+            missing = [p.name for p in paths if not p.exists()]
+            if missing:
+                raise SystemExit(f"bench: axis {axis} of {n_axes} on {spec}: no "
+                                 f"{', '.join(missing)} (the node failed; its error is above)")
+            emu, ctrl = (json.loads(p.read_text()) for p in paths)
             rates.append(emu["cycles"] / emu["wall_time_s"])
             cpu += emu["cpu_s"] + ctrl["cpu_s"]  # the nodes' own loops, start-up excluded
             frames += emu["frames"]["tx"] + emu["frames"]["rx"]
@@ -455,29 +459,35 @@ def main() -> int:
                          "(writes results/axes_<interface>.json)")
     ap.add_argument("--axes-duration", type=float, default=0.05, metavar="S")
     args = ap.parse_args()
-    if args.axes_only and not args.axes_only.startswith("udp_multicast"):
-        res = axes_only(args.axes_only, args.axes_duration)
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        name = args.axes_only.split(":", 1)[0]
-        (RESULTS / f"axes_{name}.json").write_text(json.dumps(res, indent=2) + "\n")
-        print(axes_table(res))
-        return 0
-    from hil.bus import check_multicast_confined
-    from hil.errors import LeakRefused
+    from hil.bus import check_multicast_confined, parse_spec
+    from hil.errors import BusSpecError, LeakRefused
 
-    try:
-        check_multicast_confined(GROUP.split(":", 1)[1])
-    except LeakRefused:
-        from hil import netns
-
-        netns.probe()
-        env = {**os.environ, netns.ENV_MARK: "1"}
-        cmd = [*netns.unshare_argv(), sys.executable, "-m", "bench", *sys.argv[1:]]
-        return subprocess.call(cmd, env=env, cwd=ROOT)
+    axes_spec = None
     if args.axes_only:
-        res = axes_only(args.axes_only, args.axes_duration)
+        try:
+            axes_spec = parse_spec(args.axes_only)
+        except BusSpecError as exc:
+            ap.error(str(exc))
+        if axes_spec.interface == "virtual":
+            ap.error("--axes-only starts processes: the virtual interface connects buses "
+                     "inside one process only (use udp_multicast or socketcan)")
+        if not args.axes_duration > 0:
+            ap.error("--axes-duration must be > 0")
+    if axes_spec is None or axes_spec.is_multicast:
+        group = axes_spec.channel if axes_spec is not None else GROUP.split(":", 1)[1]
+        try:
+            check_multicast_confined(group)
+        except LeakRefused:
+            from hil import netns
+
+            netns.probe()
+            env = {**os.environ, netns.ENV_MARK: "1"}
+            cmd = [*netns.unshare_argv(), sys.executable, "-m", "bench", *sys.argv[1:]]
+            return subprocess.call(cmd, env=env, cwd=ROOT)
+    if axes_spec is not None:
+        res = axes_only(str(axes_spec), args.axes_duration)
         RESULTS.mkdir(parents=True, exist_ok=True)
-        (RESULTS / "axes_udp_multicast.json").write_text(json.dumps(res, indent=2) + "\n")
+        (RESULTS / f"axes_{axes_spec.interface}.json").write_text(json.dumps(res, indent=2) + "\n")
         print(axes_table(res))
         return 0
     res = run_all(args.quick)
