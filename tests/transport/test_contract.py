@@ -7,7 +7,7 @@ private namespace, and .ci/run runs it on socketcan:vcan0 inside the VM.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import can
@@ -99,26 +99,34 @@ def test_lockstep_nodes_run_over_this_bus(bus_spec: str) -> None:
     assert e.rx_counters.rejected == 0
 
 
-def test_bad_frames_are_counted_and_the_run_goes_on(bus_spec: str) -> None:
-    proto = Protocol(0)
-    cmd = proto.command
-    injected = {"unknown_id": 5, "wrong_length": 5, "wrong_crc": 5}
+def _intruder(frames: list[tuple[int, bytes]], rounds: int = 5) -> Callable[[str], None]:
+    """A third node that sends ``frames`` (ID, payload) ``rounds`` times, 5 ms apart."""
 
-    def intruder(spec: str) -> None:
+    def send(spec: str) -> None:
         bus = open_bus(spec)
         try:
             time.sleep(0.05)
-            for _ in range(5):
-                bus.send(can.Message(arbitration_id=0x555, data=b"\x01" * 8, is_extended_id=False))
-                bus.send(can.Message(arbitration_id=cmd.frame_id, data=b"\x00" * 5,
-                                     is_extended_id=False))
-                bad = cmd.pack(0, 0, 1.0, 1.0, 1.0, 1)
-                bad[5] ^= 0x40
-                bus.send(can.Message(arbitration_id=cmd.frame_id, data=bad, is_extended_id=False))
+            for _ in range(rounds):
+                for fid, data in frames:
+                    bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
                 time.sleep(0.005)
         finally:
             bus.shutdown()
 
+    return send
+
+
+def _bad_crc_command() -> tuple[int, bytes]:
+    cmd = Protocol(0).command
+    bad = cmd.pack(0, 0, 1.0, 1.0, 1.0, 1)
+    bad[5] ^= 0x40
+    return cmd.frame_id, bytes(bad)
+
+
+def test_bad_frames_are_counted_and_the_run_goes_on(bus_spec: str) -> None:
+    cmd = Protocol(0).command
+    injected = {"unknown_id": 5, "wrong_length": 5, "wrong_crc": 5}
+    intruder = _intruder([(0x555, b"\x01" * 8), (cmd.frame_id, b"\x00" * 5), _bad_crc_command()])
     e, c = _run_nodes(bus_spec, ["run.duration_s=0.2"], intruder)
     assert e.exit_reason == "finished" and e.commands_lost == 0
     for reason, n in injected.items():
@@ -130,25 +138,9 @@ def test_bad_frames_are_counted_and_the_run_goes_on(bus_spec: str) -> None:
 def test_receive_filters_keep_other_frames_out_of_the_nodes(bus_spec: str) -> None:
     """run.receive_filters: other axes' and unknown frames never reach the nodes (on
     socketcan the kernel drops them); frames on the node's own IDs still arrive and count."""
-    cmd = Protocol(0).command
     other_axis = Protocol(3)
-
-    def intruder(spec: str) -> None:
-        bus = open_bus(spec)
-        try:
-            time.sleep(0.05)
-            for _ in range(5):
-                bus.send(can.Message(arbitration_id=0x555, data=b"\x01" * 8, is_extended_id=False))
-                for codec in (other_axis.command, other_axis.encoder):
-                    bus.send(can.Message(arbitration_id=codec.frame_id, data=bytes(8),
-                                         is_extended_id=False))
-                bad = cmd.pack(0, 0, 1.0, 1.0, 1.0, 1)
-                bad[5] ^= 0x40
-                bus.send(can.Message(arbitration_id=cmd.frame_id, data=bad, is_extended_id=False))
-                time.sleep(0.005)
-        finally:
-            bus.shutdown()
-
+    intruder = _intruder([(0x555, b"\x01" * 8), (other_axis.command.frame_id, bytes(8)),
+                          (other_axis.encoder.frame_id, bytes(8)), _bad_crc_command()])
     e, c = _run_nodes(bus_spec, ["run.duration_s=0.2", "run.receive_filters=true"], intruder)
     assert e.exit_reason == "finished" and e.commands_lost == 0
     assert e.rx_counters.unknown_id == 0 and e.rx_counters.other_axis == 0
