@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -54,15 +55,22 @@ def test_realtime_1khz_for_seconds_loses_no_frame(tmp_path: Path) -> None:
                                                                                       rel=0.02)
 
 
-def test_silence_latches_the_safe_state_and_a_reset_frame_leaves_it(tmp_path: Path) -> None:
-    fault = 'faults=[{kind = "silence", target = "command", start_s = 0.6, end_s = 0.7}]'
+def _run_silence(tmp_path: Path, fault: str, duration_s: float) -> tuple[Any, dict[str, Any]]:
+    """The real-time scenario with one silence fault, a reset 50 ms after the safe state, a
+    40-period watchdog and criteria that let the fault happen; returns (process, report)."""
     r = drive_hil("run", "scenarios/pmsm_realtime.toml", "--out", str(tmp_path), "--no-plots",
-                  "--set", "run.duration_s=1.5", "--set", fault,
+                  "--set", f"run.duration_s={duration_s}", "--set", fault,
                   "--set", "controller.reset_after_s=0.05", "--set", "plant.max_current_a=1000",
                   "--set", "run.watchdog_periods=40",
                   "--set", "criteria.safe_state_allowed=true", "--set", "criteria.miss_rate=1",
                   "--set", "criteria.lost_frames=1000000")
     rep = json.loads((tmp_path / "report.json").read_text())
+    return r, rep
+
+
+def test_silence_latches_the_safe_state_and_a_reset_frame_leaves_it(tmp_path: Path) -> None:
+    fault = 'faults=[{kind = "silence", target = "command", start_s = 0.6, end_s = 0.7}]'
+    r, rep = _run_silence(tmp_path, fault, 1.5)
     assert rep["cycles"] == 3000, r.stdout + r.stderr
     ev = rep["events"]
     # the watchdog (40 periods of 0.5 ms: longer than a host hiccup) fired as soon as the
@@ -139,13 +147,7 @@ def test_kill_emulator_the_controller_stops_and_run_fails_clearly(tmp_path: Path
 
 def test_sensor_silence_switches_the_controller_outputs_off(tmp_path: Path) -> None:
     fault = 'faults=[{kind = "silence", target = "sensor", start_s = 0.5, end_s = 0.6}]'
-    r = drive_hil("run", "scenarios/pmsm_realtime.toml", "--out", str(tmp_path), "--no-plots",
-                  "--set", "run.duration_s=1.0", "--set", fault,
-                  "--set", "controller.reset_after_s=0.05", "--set", "plant.max_current_a=1000",
-                  "--set", "run.watchdog_periods=40",
-                  "--set", "criteria.safe_state_allowed=true", "--set", "criteria.miss_rate=1",
-                  "--set", "criteria.lost_frames=1000000")
-    rep = json.loads((tmp_path / "report.json").read_text())
+    r, rep = _run_silence(tmp_path, fault, 1.0)
     assert rep["cycles"] == 2000, r.stdout + r.stderr
     ctrl = rep["controller"]
     assert ctrl["safe_outputs_on_silence"] >= 1
