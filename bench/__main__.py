@@ -176,8 +176,13 @@ def axes_run(spec: str, n_axes: int, duration_s: float,
                                            *common], cwd=ROOT))
             procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", "emulator",
                                            *common], cwd=ROOT))
-        for p in procs:
-            p.wait(timeout=900)
+        try:
+            for p in procs:
+                p.wait(timeout=900)
+        except subprocess.TimeoutExpired:
+            for p in procs:
+                p.kill()
+            raise SystemExit(f"bench: {n_axes} axes on {spec} did not finish in 900 s") from None
         rates, cpu, frames, seen, cycles = [], 0.0, 0, 0, 0
         for axis in range(n_axes):
             paths = [Path(d) / f"a{axis}" / f"{role}.json" for role in ("emulator", "controller")]

@@ -44,7 +44,7 @@ from hil.timing import Clock, CycleMonitor, MonotonicClock, percentiles_us
 from hil.transforms import abc_to_dq, dq_to_abc
 
 FINISHED, SAFE_STATE = 3, 2
-#: adaptation gains per SRM update law (relative rates; docs/srm.md has how they were chosen)
+#: adaptation gains per SRM update law (relative rates, measured in docs/srm.md)
 DEFAULT_GAIN = {"lyapunov": 1e-6, "gradient": 2.0, "normalized_gradient": 1e4,
                 "least_squares": 1e5, "ls_forgetting": 1e5}
 RESET_FAULT = 1
