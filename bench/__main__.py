@@ -45,8 +45,8 @@ def repeat(fn: Callable[[], float], reps: int) -> dict[str, float]:
 
 
 def plant_pmsm_us(periods: int) -> float:
+    from drive_hil.scenario import Scenario
     from emulator.plant import pmsm
-    from hil.scenario import Scenario
 
     sc = Scenario()
     step = pmsm.make_stepper(sc.plant_params(), sc.run.control_period_s, sc.plant.substeps)
@@ -72,8 +72,8 @@ def srm_law_us(law: str, periods: int) -> float:
     from controller.laws.srm import SrmControl, SrmGains, SrmModel
     from controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
     from controller.references import SpeedReference
+    from drive_hil.scenario import ReferenceConfig
     from emulator.plant import srm
-    from hil.scenario import ReferenceConfig
 
     p = srm.SrmParams()
     m = SrmModel.of(p)
@@ -147,9 +147,9 @@ def echo_per_s(spec: str, n: int, frames_out: int = 1) -> float:
 def lockstep(spec: str, duration_s: float, extra: list[str] | None = None) -> dict[str, Any]:
     """One two-process lockstep run of the seed scenario; cycles per second of the loop
     (emulator's wall time, process start-up excluded)."""
-    from hil.bus import parse_spec
-    from hil.runner import run_scenario
-    from hil.scenario import load_scenario
+    from drive_hil.runner import run_scenario
+    from drive_hil.scenario import load_scenario
+    from drive_hil.wire.bus import parse_spec
 
     sets = [f"run.duration_s={duration_s}", *(extra or [])]
     sc = load_scenario(ROOT / "scenarios" / "pmsm_seed.toml", sets)
@@ -172,9 +172,9 @@ def axes_run(spec: str, n_axes: int, duration_s: float,
                       f"run.axis={axis}", "--set", f"run.duration_s={duration_s}"]
             for s in extra or []:
                 common += ["--set", s]
-            procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", "controller",
+            procs.append(subprocess.Popen([sys.executable, "-m", "drive_hil.cli", "controller",
                                            *common], cwd=ROOT))
-            procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", "emulator",
+            procs.append(subprocess.Popen([sys.executable, "-m", "drive_hil.cli", "emulator",
                                            *common], cwd=ROOT))
         try:
             for p in procs:
@@ -312,9 +312,9 @@ def run_all(quick: bool) -> dict[str, Any]:
 def realtime_run(spec: str, hz: int, duration_s: float) -> dict[str, Any]:
     """The real-time scenario at ``hz`` for ``duration_s``: timing figures only (the control
     gains are the scenario's; what counts here is whether the loop keeps its deadlines)."""
-    from hil.bus import parse_spec
-    from hil.runner import run_scenario
-    from hil.scenario import load_scenario
+    from drive_hil.runner import run_scenario
+    from drive_hil.scenario import load_scenario
+    from drive_hil.wire.bus import parse_spec
 
     sets = [f"run.control_period_s={1.0 / hz}", f"run.duration_s={duration_s}",
             "criteria.safe_state_allowed=true", "plant.max_current_a=1000"]
@@ -338,7 +338,7 @@ def write_synthetic_log(path: Path, n_frames: int) -> None:
     """A lockstep-like log: encoder, currents and command frames of one axis at 10 kHz."""
     import can
 
-    from hil.protocol import Protocol
+    from drive_hil.wire.protocol import Protocol
 
     p = Protocol(0)
     t0 = 1.7e9
@@ -363,9 +363,9 @@ def reader_frames_per_s(path: Path) -> float:
 
 
 def analyze_frames_per_s(path: Path) -> float:
-    from hil.analysis.analyze import analyze
-    from hil.analysis.logs import read_log
-    from hil.protocol import load_database
+    from drive_hil.analysis.analyze import analyze
+    from drive_hil.analysis.logs import read_log
+    from drive_hil.wire.protocol import load_database
 
     t0 = time.perf_counter()
     fr = read_log(path)
@@ -464,8 +464,8 @@ def main() -> int:
                          "(writes results/axes_<interface>.json)")
     ap.add_argument("--axes-duration", type=float, default=0.05, metavar="S")
     args = ap.parse_args()
-    from hil.bus import check_multicast_confined, parse_spec
-    from hil.errors import BusSpecError, LeakRefused
+    from drive_hil.errors import BusSpecError, LeakRefused
+    from drive_hil.wire.bus import check_multicast_confined, parse_spec
 
     axes_spec = None
     if args.axes_only:
@@ -483,7 +483,7 @@ def main() -> int:
         try:
             check_multicast_confined(group)
         except LeakRefused:
-            from hil import netns
+            from drive_hil.host import netns
 
             netns.probe()
             env = {**os.environ, netns.ENV_MARK: "1"}

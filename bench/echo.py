@@ -15,7 +15,7 @@ import time
 
 import can
 
-from hil.bus import open_bus
+from drive_hil.wire.bus import open_bus
 
 
 def server(spec: str) -> None:

@@ -35,13 +35,13 @@ from controller.laws.pmsm_mras import (
 from controller.laws.srm import SrmControl, SrmGains, SrmModel
 from controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
 from controller.references import SpeedReference
-from hil.bus import set_receive_filters
-from hil.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus
-from hil.faults import WireFaults, register_ids
-from hil.protocol import Protocol, seq_delta
-from hil.scenario import Scenario
-from hil.timing import Clock, CycleMonitor, MonotonicClock, percentiles_us
-from hil.transforms import abc_to_dq, dq_to_abc
+from drive_hil.faults import WireFaults, register_ids
+from drive_hil.scenario import Scenario
+from drive_hil.timing import Clock, CycleMonitor, MonotonicClock, percentiles_us
+from drive_hil.wire.bus import set_receive_filters
+from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus
+from drive_hil.wire.protocol import Protocol, seq_delta
+from drive_hil.wire.transforms import abc_to_dq, dq_to_abc
 
 FINISHED, SAFE_STATE = 3, 2
 #: adaptation gains per SRM update law (relative rates, measured in docs/srm.md)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from hil.scenario import ReferenceConfig
+from drive_hil.scenario import ReferenceConfig
 
 RPM = 2.0 * math.pi / 60.0
 

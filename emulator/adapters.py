@@ -11,10 +11,10 @@ import math
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from drive_hil.scenario import Scenario
+from drive_hil.wire.transforms import dq_to_abc, inverse_park, park
 from emulator.inverter import limit_star_voltage
 from emulator.plant import pmsm, srm
-from hil.scenario import Scenario
-from hil.transforms import dq_to_abc, inverse_park, park
 
 TWO_PI = 2.0 * math.pi
 RPM = TWO_PI / 60.0

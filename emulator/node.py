@@ -33,14 +33,14 @@ from typing import Any
 import can
 import numpy as np
 
+from drive_hil.faults import WireFaults, register_ids
+from drive_hil.scenario import PLANT_FAULTS, FaultConfig, Scenario
+from drive_hil.timing import Clock, CycleMonitor, MonotonicClock, histogram_us, percentiles_us
+from drive_hil.wire.bus import set_receive_filters
+from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus
+from drive_hil.wire.protocol import SEQ_MODULO, Protocol, seq_delta
 from emulator.adapters import make_adapter
 from emulator.load import LoadProfile
-from hil.bus import set_receive_filters
-from hil.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus
-from hil.faults import WireFaults, register_ids
-from hil.protocol import SEQ_MODULO, Protocol, seq_delta
-from hil.scenario import PLANT_FAULTS, FaultConfig, Scenario
-from hil.timing import Clock, CycleMonitor, MonotonicClock, histogram_us, percentiles_us
 
 TWO_PI = 2.0 * math.pi
 RPM = TWO_PI / 60.0

@@ -16,7 +16,7 @@ import can
 import pytest
 from can.interfaces.udp_multicast import bus as udp_bus
 
-from hil.bus import check_multicast_confined
+from drive_hil.wire.bus import check_multicast_confined
 
 ROOT = Path(__file__).resolve().parent.parent
 

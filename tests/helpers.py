@@ -9,8 +9,8 @@ from typing import Any
 import can
 
 from controller.node import ControllerNode
+from drive_hil.scenario import Scenario, load_scenario
 from emulator.node import EmulatorNode
-from hil.scenario import Scenario, load_scenario
 
 
 def virtual_bus(channel: str) -> can.BusABC:

@@ -13,11 +13,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.analysis.analyze import _e2e_states, analyze, e2e_p01_crc
-from hil.analysis.bits import frame_bits
-from hil.analysis.logs import read_log
-from hil.e2e import E2EReceiver, crc_ok
-from hil.protocol import Protocol, load_database
+from drive_hil.analysis.analyze import _e2e_states, analyze, e2e_p01_crc
+from drive_hil.analysis.bits import frame_bits
+from drive_hil.analysis.logs import read_log
+from drive_hil.wire.e2e import E2EReceiver, crc_ok
+from drive_hil.wire.protocol import Protocol, load_database
 
 DB = load_database()
 P = Protocol(0)
@@ -137,7 +137,7 @@ def test_foreign_candump_and_asc_logs(tmp_path: Path) -> None:
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "drive_hil.cli", *args], capture_output=True,
                           text=True, timeout=120)
 
 

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.analysis.bits import (
+from drive_hil.analysis.bits import (
     crc15,
     fd_nominal_bits,
     fd_worst_case_bits,

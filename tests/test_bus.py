@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.bus import (
+from drive_hil.errors import BusSpecError, LeakRefused
+from drive_hil.wire.bus import (
     DEFAULT_MULTICAST_GROUP,
     check_multicast_confined,
     multicast_route_device,
@@ -17,7 +18,6 @@ from hil.bus import (
     resolve_auto,
     socketcan_up,
 )
-from hil.errors import BusSpecError, LeakRefused
 
 HEADER = "Iface\tDestination\tGateway \tFlags\tRefCnt\tUse\tMetric\tMask\t\tMTU\tWindow\tIRTT\n"
 
@@ -91,7 +91,7 @@ def test_a_side_started_alone_refuses_outside_a_namespace(scenario_path: Path) -
         pytest.skip("this test process already runs in a loopback-only namespace")
     for role in ("emulator", "controller"):
         r = subprocess.run(
-            [sys.executable, "-m", "hil.cli", role, str(scenario_path), "--bus",
+            [sys.executable, "-m", "drive_hil.cli", role, str(scenario_path), "--bus",
              f"udp_multicast:{DEFAULT_MULTICAST_GROUP}"],
             capture_output=True, text=True, timeout=60)
         assert r.returncode == 2

@@ -10,9 +10,9 @@ from typing import Any
 import can
 import pytest
 
-from hil.errors import ConfigError
-from hil.report import fault_table
-from hil.scenario import load_scenario
+from drive_hil.errors import ConfigError
+from drive_hil.report import fault_table
+from drive_hil.scenario import load_scenario
 
 from .helpers import run_nodes
 
@@ -86,7 +86,7 @@ def test_flood_of_bad_frames_is_counted_and_the_run_goes_on() -> None:
     # every flood frame the emulator saw is accounted for; a random frame almost never has
     # a valid CRC, and never makes a wrong command (the run still tracks)
     assert counted >= 0.95 * n_flood
-    from hil.report import tracking
+    from drive_hil.report import tracking
 
     assert tracking(sc, e.trace)["speed_final_error_rpm"] < 5.0
 

@@ -10,10 +10,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controller.node import ControllerNode
+from drive_hil.scenario import load_scenario
+from drive_hil.wire.e2e import E2EReceiver, E2EStatus
+from drive_hil.wire.protocol import Protocol
 from emulator.node import EmulatorNode
-from hil.e2e import E2EReceiver, E2EStatus
-from hil.protocol import Protocol
-from hil.scenario import load_scenario
 
 P = Protocol(0)
 IDS = sorted({*P.by_id, 0x000, 0x7FF, 0x101, 0x201, 0x555})

@@ -9,9 +9,16 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from drive_hil.wire.transforms import (
+    abc_to_dq,
+    clarke,
+    dq_to_abc,
+    inverse_clarke,
+    inverse_park,
+    park,
+)
 from emulator.inverter import limit_star_voltage
 from emulator.plant import pmsm
-from hil.transforms import abc_to_dq, clarke, dq_to_abc, inverse_clarke, inverse_park, park
 
 P = pmsm.PmsmParams()
 finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False)

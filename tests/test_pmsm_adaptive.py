@@ -14,8 +14,8 @@ from controller.laws.pmsm_mras import (
     error_matrix,
     lyapunov_p,
 )
-from hil.report import estimates, tracking
-from hil.scenario import Scenario, load_scenario
+from drive_hil.report import estimates, tracking
+from drive_hil.scenario import Scenario, load_scenario
 
 from .helpers import run_nodes
 

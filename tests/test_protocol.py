@@ -7,9 +7,9 @@ from e2e.crc import calculate_crc8
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, crc_ok
-from hil.errors import SignalRangeError
-from hil.protocol import MAX_AXES, Protocol, cycle_time_s, load_database, seq_delta
+from drive_hil.errors import SignalRangeError
+from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, crc_ok
+from drive_hil.wire.protocol import MAX_AXES, Protocol, cycle_time_s, load_database, seq_delta
 
 DB = load_database()
 PROTOS = [Protocol(axis) for axis in range(MAX_AXES)]

@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from hil import netns
+from drive_hil.host import netns
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.netns, pytest.mark.slow,
@@ -19,7 +19,7 @@ pytestmark = [pytest.mark.netns, pytest.mark.slow,
 
 
 def drive_hil(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "drive_hil.cli", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT)
 
 
@@ -105,7 +105,7 @@ def _kill_script(role: str, after_s: float, extra: list[str], out: Path) -> str:
         f"        threading.Timer({after_s}, lambda: os.kill(p.pid, signal.SIGKILL)).start()\n"
         "    return p\n"
         "subprocess.Popen = popen\n"
-        "from hil.cli import main\n"
+        "from drive_hil.cli import main\n"
         f"sys.exit(main(['run', 'scenarios/pmsm_realtime.toml', '--out', {str(out)!r},\n"
         f"    '--no-plots', *{extra!r}]))\n"
     )

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.errors import ConfigError
-from hil.scenario import load_scenario, parse_override
+from drive_hil.errors import ConfigError
+from drive_hil.scenario import load_scenario, parse_override
 
 
 def test_seed_scenario_loads_with_the_required_keys(scenario_path: Path) -> None:
@@ -63,7 +63,7 @@ def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "drive_hil.cli", *args], capture_output=True,
                           text=True, timeout=60)
 
 

@@ -21,9 +21,9 @@ from controller.laws.srm_adaptive import (
     regressor,
     true_parameters,
 )
+from drive_hil.report import estimates as report_estimates
+from drive_hil.report import torque_ripple, tracking
 from emulator.plant import srm
-from hil.report import estimates as report_estimates
-from hil.report import torque_ripple, tracking
 
 from .helpers import run_nodes
 
@@ -238,7 +238,7 @@ def test_least_squares_converges_better_than_gradient(
 def test_adaptive_run_plots_its_estimates(tmp_path: Any) -> None:
     """The SRM estimates plot (five parameters against the fundamental); a regression: the
     PMSM plot's signals were looked up for the SRM and the run ended in a KeyError."""
-    from hil.plots import write_plots
+    from drive_hil.plots import write_plots
 
     sc, e, _ = run_srm([*ADAPTIVE, "controller.update_law=least_squares", "run.duration_s=0.2"],
                        "srm-plots")

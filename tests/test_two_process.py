@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from hil import netns
-from hil.bus import DEFAULT_MULTICAST_GROUP
+from drive_hil.host import netns
+from drive_hil.wire.bus import DEFAULT_MULTICAST_GROUP
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -35,7 +35,7 @@ def test_transport_contract_on_udp_multicast_in_a_namespace() -> None:
 def test_drive_hil_run_seed_scenario_in_two_processes(tmp_path: Path) -> None:
     """The README's main job: two processes, namespace made by drive-hil itself."""
     out = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "scenarios/pmsm_seed.toml",
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "run", "scenarios/pmsm_seed.toml",
                         "--out", str(out)], capture_output=True, text=True, timeout=300,
                        cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -74,7 +74,7 @@ def test_drive_hil_run_seed_scenario_in_two_processes(tmp_path: Path) -> None:
 
 @needs_netns
 def test_emulator_alone_reaches_safe_state_and_exits_nonzero(tmp_path: Path) -> None:
-    r = _in_netns(sys.executable, "-m", "hil.cli", "emulator", "scenarios/pmsm_seed.toml",
+    r = _in_netns(sys.executable, "-m", "drive_hil.cli", "emulator", "scenarios/pmsm_seed.toml",
                   "--bus", f"udp_multicast:{DEFAULT_MULTICAST_GROUP}", "--out", str(tmp_path),
                   "--set", "run.startup_timeout_s=0.5", timeout=120)
     assert r.returncode == 1, r.stderr
@@ -88,7 +88,7 @@ def test_killed_controller_leads_to_safe_state_and_a_clear_failure(tmp_path: Pat
     """kill -9 of the controller mid-run: the watchdog latches the safe state, run exits 1."""
     script = (
         "import os, signal, subprocess, sys, time, threading\n"
-        "from hil import runner\n"
+        "from drive_hil import runner\n"
         "orig = subprocess.Popen\n"
         "def popen(cmd, *a, **k):\n"
         "    p = orig(cmd, *a, **k)\n"
@@ -96,7 +96,7 @@ def test_killed_controller_leads_to_safe_state_and_a_clear_failure(tmp_path: Pat
         "        threading.Timer(1.5, lambda: os.kill(p.pid, signal.SIGKILL)).start()\n"
         "    return p\n"
         "subprocess.Popen = popen\n"
-        "from hil.cli import main\n"
+        "from drive_hil.cli import main\n"
         f"sys.exit(main(['run', 'scenarios/pmsm_seed.toml', '--out', {str(tmp_path)!r},\n"
         "    '--no-plots', '--set', 'run.duration_s=30', '--set', 'run.command_timeout_s=0.05']))\n"
     )

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.bus import socketcan_up
+from drive_hil.wire.bus import socketcan_up
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.vcan,
@@ -41,7 +41,7 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
         line_buffered = ["stdbuf", "-oL"] if shutil.which("stdbuf") else []
         dump = subprocess.Popen([*line_buffered, "candump", "-L", "vcan0"], stdout=logf)
         emu = subprocess.Popen(
-            [sys.executable, "-m", "hil.cli", "emulator", "scenarios/pmsm_seed.toml", "--bus",
+            [sys.executable, "-m", "drive_hil.cli", "emulator", "scenarios/pmsm_seed.toml", "--bus",
              "socketcan:vcan0", "--out", str(out), "--report",
              "--set", "criteria.estimate_rel_error=inf"], cwd=ROOT)
         ctrl = subprocess.Popen([str(build / "c_controller"), "vcan0"],
@@ -75,7 +75,7 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
     dec = subprocess.run([sys.executable, "-m", "cantools", "decode", "dbc/drive.dbc"],
                          stdin=log.open(), capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert "VoltageCommand(" in dec.stdout and "EncoderSample(" in dec.stdout
-    an = subprocess.run([sys.executable, "-m", "hil.cli", "analyze", str(log), "--json"],
+    an = subprocess.run([sys.executable, "-m", "drive_hil.cli", "analyze", str(log), "--json"],
                         capture_output=True, text=True, cwd=ROOT, timeout=300)
     res = json.loads(an.stdout)
     assert res["frames"] >= 3 * rep["cycles"]
@@ -88,10 +88,11 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root")
 def test_drive_hil_vcan_up_and_down() -> None:
-    up = subprocess.run([sys.executable, "-m", "hil.cli", "vcan", "up", "--name", "vcan7"],
+    up = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vcan", "up", "--name", "vcan7"],
                         capture_output=True, text=True, timeout=60)
     assert up.returncode == 0, up.stderr
     assert socketcan_up("vcan7")
-    down = subprocess.run([sys.executable, "-m", "hil.cli", "vcan", "down", "--name", "vcan7"],
+    down = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vcan", "down", "--name",
+                           "vcan7"],
                           capture_output=True, text=True, timeout=60)
     assert down.returncode == 0 and not Path("/sys/class/net/vcan7").exists()

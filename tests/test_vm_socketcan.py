@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.bus import socketcan_up
-from hil.vm import VmUnavailable, find_kernel, find_tools
+from drive_hil.host.vm import VmUnavailable, find_kernel, find_tools
+from drive_hil.wire.bus import socketcan_up
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,11 +42,11 @@ def test_socketcan_suite_in_vm(tmp_path: Path) -> None:
     script = (
         f"{sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
         f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {tmp_path / 'pt'} && "
-        f"{sys.executable} -m hil.cli run scenarios/pmsm_seed.toml --bus auto --no-plots "
+        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed.toml --bus auto --no-plots "
         f"--out {out}"
     )
     env = {**os.environ}
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "vm", "--rwdir", str(tmp_path),
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vm", "--rwdir", str(tmp_path),
                         "--timeout", "1400", "--", "sh", "-c", script],
                        capture_output=True, text=True, timeout=1500, cwd=ROOT, env=env)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-3000:]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from hil.analysis.wcrt import WcrtMessage, analyse, frame_time_s
+from drive_hil.analysis.wcrt import WcrtMessage, analyse, frame_time_s
 
 
 def test_davis_2007_three_message_example() -> None:

@@ -18,7 +18,7 @@ SCENARIO = str(ROOT / "scenarios" / "pmsm_seed.toml")
 def test_controller_holds_the_seed_scenario(drive_hil_emulator, request, tmp_path) -> None:  # type: ignore[no-untyped-def]
     bus = request.config.getoption("--drive-hil-bus")
     run = drive_hil_emulator(SCENARIO, bus=bus, sets=["run.duration_s=0.3"])
-    controller = subprocess.Popen([sys.executable, "-m", "hil.cli", "controller", SCENARIO,
+    controller = subprocess.Popen([sys.executable, "-m", "drive_hil.cli", "controller", SCENARIO,
                                    "--bus", bus, "--out", str(tmp_path),
                                    "--set", "run.duration_s=0.3"])
     try:

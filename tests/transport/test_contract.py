@@ -13,8 +13,8 @@ from typing import Any
 import can
 import pytest
 
-from hil.bus import open_bus
-from hil.protocol import Protocol
+from drive_hil.wire.bus import open_bus
+from drive_hil.wire.protocol import Protocol
 
 from ..helpers import run_nodes
 

@@ -18,8 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from hil.errors import ConfigError
-from hil.scenario import load_scenario, parse_override
+from drive_hil.errors import ConfigError
+from drive_hil.scenario import load_scenario, parse_override
 
 
 def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
@@ -57,7 +57,7 @@ def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out:
         index, combo = index_combo
         name = run_name(combo)
         run_dir = out / name
-        cmd = [sys.executable, "-m", "hil.cli", "run", scenario, "--out", str(run_dir),
+        cmd = [sys.executable, "-m", "drive_hil.cli", "run", scenario, "--out", str(run_dir),
                "--no-plots", "--quiet", "--bus", bus]
         if bus.startswith("socketcan"):
             cmd += ["--set", f"run.axis={index % 8}"]  # runs on one bus stay apart by node id

@@ -8,7 +8,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.errors import ConfigError
+from drive_hil.errors import ConfigError
 
 
 @dataclass

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.analysis.logs import FrameArrays
+from drive_hil.analysis.logs import FrameArrays
 
 
 def write_outputs(res: dict[str, Any], fr: FrameArrays, db: Any, out: Path) -> list[Path]:

@@ -22,7 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from hil.errors import HilError
+from drive_hil.errors import HilError
 
 CARRIED_ENV = ("PATH", "VIRTUAL_ENV", "PYTHONPATH", "PYTHONHASHSEED", "HOME", "LANG", "CI",
                "DRIVE_HIL_DBC", "TZ")

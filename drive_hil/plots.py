@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from controller.references import RPM, SpeedReference
-from hil.scenario import Scenario
+from drive_hil.scenario import Scenario
 
 
 def write_plots(sc: Scenario, trace: dict[str, np.ndarray], out: Path,
@@ -103,7 +103,7 @@ def _estimates_plot(sc: Scenario, series: dict[str, list[float]],
 
 def _srm_estimates_plot(sc: Scenario, series: dict[str, list[float]], out: Path,
                         plt: Any) -> Path:
-    from hil.report import SRM_ESTIMATES, srm_truth
+    from drive_hil.report import SRM_ESTIMATES, srm_truth
 
     truth = srm_truth(sc)
     te = np.asarray(series["t"])

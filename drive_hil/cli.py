@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hil.errors import HilError
+from drive_hil.errors import HilError
 
 EPILOG = "Exit status: 0 pass, 1 fail, 2 usage or configuration error."
 
@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default="auto", help="bus spec for every run (default auto)")
     p.add_argument("--lan", action="store_true", help="allow udp_multicast onto the network")
 
-    from hil.analysis.cli import add_parsers
+    from drive_hil.analysis.cli import add_parsers
 
     add_parsers(sub, EPILOG)
     return ap
@@ -122,11 +122,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     if args.command in ("analyze", "wcrt"):
-        from hil.analysis import cli as acli
+        from drive_hil.analysis import cli as acli
 
         return acli.run_analyze(args) if args.command == "analyze" else acli.run_wcrt(args)
     if args.command == "sweep":
-        from hil.sweep import sweep
+        from drive_hil.sweep import sweep
 
         if args.jobs < 1:
             raise HilError("--jobs must be at least 1")
@@ -136,7 +136,7 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
         print(f"drive-hil: sweep {ok}/{len(rows)} passed -> {Path(args.out) / 'summary.md'}")
         return 0 if ok == len(rows) else 1
     if args.command == "vcan":
-        from hil.vcan import vcan_down, vcan_up
+        from drive_hil.host.vcan import vcan_down, vcan_up
 
         if args.action == "up":
             vcan_up(args.name, args.txqueuelen)
@@ -146,13 +146,13 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"drive-hil: {args.name} removed")
         return 0
     if args.command == "vm":
-        from hil.vm import run_in_vm
+        from drive_hil.host.vm import run_in_vm
 
         cmd = args.cmd[1:] if args.cmd[:1] == ["--"] else args.cmd
         return run_in_vm(cmd, rwdirs=args.rwdir, kvm=args.kvm, timeout_s=args.timeout)
-    from hil import runner
-    from hil.bus import parse_spec
-    from hil.scenario import load_scenario
+    from drive_hil import runner
+    from drive_hil.scenario import load_scenario
+    from drive_hil.wire.bus import parse_spec
 
     sc = load_scenario(args.scenario, args.sets)
     spec = parse_spec(args.bus)

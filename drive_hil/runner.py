@@ -20,11 +20,11 @@ from typing import Any
 import can
 import numpy as np
 
-from hil import netns
-from hil.bus import BusSpec, check_multicast_confined, open_bus, receive_filters
-from hil.errors import BusSpecError, LeakRefused
-from hil.protocol import Protocol
-from hil.scenario import Scenario
+from drive_hil.errors import BusSpecError, LeakRefused
+from drive_hil.host import netns
+from drive_hil.scenario import Scenario
+from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_bus, receive_filters
+from drive_hil.wire.protocol import Protocol
 
 EMULATOR_JSON = "emulator.json"
 CONTROLLER_JSON = "controller.json"
@@ -88,7 +88,7 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     _write_json(out / EMULATOR_JSON, summary)
     if standalone:
         # run alone (a foreign controller on the bus): the emulator's own verdict and report
-        from hil.report import build_report
+        from drive_hil.report import build_report
 
         problems = [] if result.exit_reason == "finished" else [
             f"emulator ended: {result.exit_reason}"]
@@ -136,7 +136,7 @@ def reexec_in_namespace(argv: list[str]) -> int:
         raise LeakRefused("inside the private namespace, udp_multicast is still not confined")
     netns.probe()
     env = {**os.environ, netns.ENV_MARK: "1"}
-    cmd = [*netns.unshare_argv(), sys.executable, "-m", "hil.cli", *argv]
+    cmd = [*netns.unshare_argv(), sys.executable, "-m", "drive_hil.cli", *argv]
     proc = subprocess.Popen(cmd, env=env)
     try:
         return proc.wait()
@@ -147,7 +147,8 @@ def reexec_in_namespace(argv: list[str]) -> int:
 
 def _node_cmd(role: str, sc: Scenario, spec: BusSpec, out: Path, sets: list[str],
               lan: bool) -> list[str]:
-    cmd = [sys.executable, "-m", "hil.cli", role, sc.source, "--bus", str(spec), "--out", str(out)]
+    cmd = [sys.executable, "-m", "drive_hil.cli", role, sc.source, "--bus", str(spec),
+           "--out", str(out)]
     for s in sets:
         cmd += ["--set", s]
     if lan:
@@ -172,7 +173,7 @@ def _describe_exit(role: str, code: int | None) -> str | None:
 def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: bool,
                  plots: bool, progress: bool, wall_timeout_s: float) -> dict[str, Any]:
     """Start both nodes, wait (bounded), merge their outputs; returns the report."""
-    from hil.report import build_report
+    from drive_hil.report import build_report
 
     if spec.interface == "virtual":
         raise BusSpecError(
@@ -222,7 +223,7 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
                           {"emulator": emu_p.pid, "controller": ctrl_p.pid}, wall, problems)
     report["log_file"] = str(out / sc.run.log_file)
     if plots:
-        from hil.plots import write_plots
+        from drive_hil.plots import write_plots
 
         report["plots"] = [str(p) for p in write_plots(sc, trace, out,
                                                        emu.get("estimates_series"))]

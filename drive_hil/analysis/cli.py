@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from hil.analysis.wcrt import WcrtMessage, analyse
-from hil.errors import ConfigError
-from hil.protocol import MAX_AXES, cycle_time_s, load_database
+from drive_hil.analysis.wcrt import WcrtMessage, analyse
+from drive_hil.errors import ConfigError
+from drive_hil.wire.protocol import MAX_AXES, cycle_time_s, load_database
 
 
 def add_parsers(sub: Any, epilog: str) -> None:
@@ -74,7 +74,7 @@ def message_set(db: Any, axes: int, jitter_s: float, periods: dict[str, float] |
 
 
 def scenario_periods(path: str) -> dict[str, float]:
-    from hil.scenario import load_scenario
+    from drive_hil.scenario import load_scenario
 
     sc = load_scenario(path)
     cp = sc.run.control_period_s
@@ -117,8 +117,8 @@ def measured_response(t: np.ndarray, period: float, c_s: float) -> float | None:
 
 
 def run_analyze(args: argparse.Namespace) -> int:
-    from hil.analysis.analyze import analyze
-    from hil.analysis.logs import read_log
+    from drive_hil.analysis.analyze import analyze
+    from drive_hil.analysis.logs import read_log
 
     if args.bitrate <= 0 or (args.data_bitrate is not None and args.data_bitrate <= 0):
         raise ConfigError("bitrates must be positive")
@@ -150,7 +150,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         res["wcrt"]["exceeded"] = [n for n, m in res["messages"].items()
                                    if m.get("wcrt", {}).get("exceeds_bound")]
     if args.out:
-        from hil.analysis.report_out import write_outputs
+        from drive_hil.analysis.report_out import write_outputs
 
         res["outputs"] = [str(p) for p in write_outputs(res, fr, db, Path(args.out))]
     if args.json:
@@ -158,7 +158,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         json.dump(res, sys.stdout, indent=2, default=float)
         print()
     else:
-        from hil.analysis.report_out import summary_markdown
+        from drive_hil.analysis.report_out import summary_markdown
 
         print(summary_markdown(res))
     return 0

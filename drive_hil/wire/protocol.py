@@ -22,8 +22,8 @@ from typing import Any
 import cantools
 from cantools.database.can import Message
 
-from hil.e2e import crc_ok, protect
-from hil.errors import ConfigError, SignalRangeError
+from drive_hil.errors import ConfigError, SignalRangeError
+from drive_hil.wire.e2e import crc_ok, protect
 
 __all__ = [
     "AXIS_BITS",
@@ -48,7 +48,7 @@ def default_dbc_path() -> Path:
     env = os.environ.get("DRIVE_HIL_DBC")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent.parent / "dbc" / "drive.dbc"
+    return Path(__file__).resolve().parents[2] / "dbc" / "drive.dbc"
 
 
 @cache

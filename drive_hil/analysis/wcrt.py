@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any
 
-from hil.analysis.bits import worst_case_bits
+from drive_hil.analysis.bits import worst_case_bits
 
 EPS = 1e-12
 

@@ -30,11 +30,11 @@ import heapq
 import random
 from typing import TYPE_CHECKING, Any
 
-from hil.errors import ConfigError
-from hil.scenario import PLANT_FAULTS, WIRE_FAULTS, FaultConfig
+from drive_hil.errors import ConfigError
+from drive_hil.scenario import PLANT_FAULTS, WIRE_FAULTS, FaultConfig
 
 if TYPE_CHECKING:
-    from hil.scenario import Scenario
+    from drive_hil.scenario import Scenario
 
 SENSOR_MESSAGES = ("EncoderSample", "PhaseCurrents", "EmulatorStatus")
 COMMAND_MESSAGES = ("VoltageCommand", "ControllerEstimates", "DriveRequest")
@@ -176,7 +176,7 @@ _FRAME_IDS: dict[str, int] = {}
 
 def _with_counter_shift(data: bytes, name: str, shift: int) -> bytes:
     """The same payload with the E2E counter moved ahead and a valid CRC."""
-    from hil.e2e import COUNTER_MODULO, protect
+    from drive_hil.wire.e2e import COUNTER_MODULO, protect
 
     b = bytearray(data)
     c = ((b[1] & 0x0F) + shift) % COUNTER_MODULO

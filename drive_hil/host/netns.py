@@ -12,7 +12,7 @@ import os
 import shutil
 import subprocess
 
-from hil.errors import LeakRefused
+from drive_hil.errors import LeakRefused
 
 ENV_MARK = "DRIVE_HIL_IN_NETNS"
 SETUP = 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"'

@@ -3,9 +3,10 @@
 Per message: count, cycle-time statistics against the DBC's cycle time, violations (an
 interval outside (1 +- tolerance) x cycle), gaps (an interval above 2 x cycle), the AUTOSAR E2E
 states of every protected frame (CRC checked with a vectorized CRC-8 SAE J1850, counters
-classified as in :mod:`hil.e2e`), decoded-signal ranges. Latency: each VoltageCommand paired with
+classified as in :mod:`drive_hil.wire.e2e`), decoded-signal
+ranges. Latency: each VoltageCommand paired with
 the PhaseCurrents frame of the sample it answers (by sequence number, per axis). Bus load:
-exact frame lengths (:mod:`hil.analysis.bits`) per 100 ms window and overall, beside the
+exact frame lengths (:mod:`drive_hil.analysis.bits`) per 100 ms window and overall, beside the
 nominal and worst-case figures.
 """
 
@@ -15,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from hil.analysis import bits as B
-from hil.analysis.logs import FrameArrays
-from hil.protocol import AXIS_MASK, cycle_time_s
+from drive_hil.analysis import bits as B
+from drive_hil.analysis.logs import FrameArrays
+from drive_hil.wire.protocol import AXIS_MASK, cycle_time_s
 
 # CRC-8 SAE J1850 (poly 0x1D) table, as AUTOSAR Crc_CalculateCRC8
 _TABLE = np.zeros(256, dtype=np.uint8)
@@ -60,9 +61,9 @@ def _stats(x: np.ndarray) -> dict[str, float | None]:
 
 def _e2e_states(counter: np.ndarray, crc_good: np.ndarray, max_delta: int = 3) -> dict[str, int]:
     """E2E classification of one message stream, exactly as the receivers do
-    (:class:`hil.e2e.E2EReceiver`, whose state depends on the history: a compiled loop over
-    small ints, fast enough for millions of frames)."""
-    from hil.e2e import E2EReceiver
+    (:class:`drive_hil.wire.e2e.E2EReceiver`, whose state depends on the history: a compiled
+    loop over small ints, fast enough for millions of frames)."""
+    from drive_hil.wire.e2e import E2EReceiver
 
     rx = E2EReceiver(max_delta)
     check = rx.check

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from controller.references import RPM, SpeedReference
-from hil.scenario import Scenario
+from drive_hil.scenario import Scenario
 
 
 def tracking(sc: Scenario, trace: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -242,8 +242,8 @@ def build_report(
 def fault_table(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None
                 ) -> list[dict[str, Any]]:
     """One entry per configured fault: injected by the sender, detected by the receiver."""
-    from hil.faults import detected, direction_of
-    from hil.scenario import WIRE_FAULTS
+    from drive_hil.faults import detected, direction_of
+    from drive_hil.scenario import WIRE_FAULTS
 
     out = []
     c = ctrl or {}

@@ -7,8 +7,8 @@ import re
 import shutil
 import subprocess
 
-from hil.bus import socketcan_up
-from hil.errors import HilError
+from drive_hil.errors import HilError
+from drive_hil.wire.bus import socketcan_up
 
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")
 

@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from controller.laws.pmsm_mras import MrasGains, ObserverGains
+from drive_hil.errors import ConfigError
 from emulator.plant.pmsm import PmsmParams
 from emulator.plant.srm import SrmParams
-from hil.errors import ConfigError
 
 __all__ = ["Scenario", "apply_overrides", "load_scenario"]
 
@@ -276,7 +276,7 @@ class CriteriaConfig:
     estimate_rel_error: float = field(default=math.inf, metadata=_pos())
     #: the final errors are averaged over this last part of the run
     final_window_s: float = field(default=0.02, metadata=_pos())
-    #: SRM: torque ripple at most (definition: hil/report.py torque_ripple) and its window
+    #: SRM: torque ripple at most (definition: drive_hil/report.py torque_ripple) and its window
     torque_ripple: float = field(default=math.inf, metadata=_pos())
     ripple_window_s: float = field(default=0.02, metadata=_pos())
 
@@ -448,6 +448,6 @@ def _cross_check(sc: Scenario) -> None:
     sc.plant_params()
     sc.controller_model()
     sc.srm_params()
-    from hil.faults import validate_faults
+    from drive_hil.faults import validate_faults
 
     validate_faults(sc)

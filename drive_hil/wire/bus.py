@@ -6,7 +6,7 @@ python-can interface works through it; the nodes only ever see a :class:`can.Bus
 
 udp_multicast carries CAN frames as UDP datagrams, which a normal route would take off this
 machine. :func:`open_bus` refuses such a bus unless the route to the group goes through the
-loopback interface (a private network namespace, see :mod:`hil.netns`) or ``lan=True``.
+loopback interface (a private network namespace, see :mod:`drive_hil.host.netns`) or ``lan=True``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any
 
 import can
 
-from hil.errors import BusSpecError, LeakRefused
+from drive_hil.errors import BusSpecError, LeakRefused
 
 __all__ = [
     "DEFAULT_MULTICAST_GROUP",

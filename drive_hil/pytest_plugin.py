@@ -39,7 +39,7 @@ class EmulatorRun:
 
     def __init__(self, scenario: str, bus: str, sets: list[str], out: Path) -> None:
         self.out = out
-        cmd = [sys.executable, "-m", "hil.cli", "emulator", scenario, "--bus", bus, "--out",
+        cmd = [sys.executable, "-m", "drive_hil.cli", "emulator", scenario, "--bus", bus, "--out",
                str(out), "--report"]
         for s in sets:
             cmd += ["--set", s]
