@@ -45,7 +45,7 @@ def repeat(fn: Callable[[], float], reps: int) -> dict[str, float]:
 
 
 def plant_pmsm_us(periods: int) -> float:
-    from drive_hil.scenario import Scenario
+    from drive_hil.config import Scenario
     from emulator.plant import pmsm
 
     sc = Scenario()
@@ -59,9 +59,16 @@ def plant_pmsm_us(periods: int) -> float:
 
 
 def plant_srm_us(periods: int) -> float:
+    """CPU time per 0.1 ms control period with 2 substeps."""
     from emulator.plant import srm
 
-    return float(srm.benchmark_step_us(periods))
+    stepper = srm.make_stepper(srm.SrmParams(), 1e-4, 2)
+    x: srm.State = (10.0, 2.0, 0.0, 20.0, 0.3)
+    u = (50.0, -20.0, 0.0, 5.0)
+    t0 = time.process_time()
+    for _ in range(periods):
+        x = stepper(x, u)
+    return (time.process_time() - t0) / periods * 1e6
 
 
 def srm_law_us(law: str, periods: int) -> float:
@@ -69,15 +76,15 @@ def srm_law_us(law: str, periods: int) -> float:
     adaptive update law, closed around the plant on the trapezoid, the plant not counted."""
     import math
 
-    from controller.laws.srm import SrmControl, SrmGains, SrmModel
+    from controller.laws.srm import SrmControl, SrmGains
     from controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
     from controller.references import SpeedReference
-    from drive_hil.scenario import ReferenceConfig
+    from drive_hil.config import ReferenceConfig
+    from drive_hil.models.srm import SrmModel
     from emulator.plant import srm
 
     p = srm.SrmParams()
-    m = SrmModel.of(p)
-    m = SrmModel(m.n_r, m.r * 1.2, m.c0 * 0.8, m.c1 * 0.9, m.j * 1.2, m.b * 1.2)
+    m = SrmModel.of(p).perturbed(0.2)  # the sweeps' controller.model_error
     dt = 1e-4
     ctrl: SrmControl | SrmAdaptive
     if law == "known":

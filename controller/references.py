@@ -6,11 +6,8 @@ d^2 omega*/dt^2; the profiles here are piecewise polynomial so all three exist.
 
 from __future__ import annotations
 
-import math
-
-from drive_hil.scenario import ReferenceConfig
-
-RPM = 2.0 * math.pi / 60.0
+from drive_hil.config import ReferenceConfig
+from drive_hil.units import RPM
 
 
 class SpeedReference:

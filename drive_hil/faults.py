@@ -1,12 +1,15 @@
-"""Fault injection: ``[[faults]]`` tables of a scenario.
+"""Every fault kind drive-hil injects, in one place: its fields, where it applies, how it is
+applied and how its detection is counted.
 
 Wire faults are applied by the node that *sends* the targeted frames (the emulator for the
-sensor direction, the controller for the command direction), between encoding and
-``bus.send``, so the receiver sees exactly what a faulty bus or a faulty sender would give it.
-Each injection is counted; the receiver's own checks (AUTOSAR E2E states, timing monitors,
-lost and late commands) count the detections, and ``report.json`` puts both side by side.
+sensor direction, the controller for the command direction), between encoding and the send,
+so the receiver sees exactly what a faulty bus or a faulty sender would give it. Plant faults
+(encoder, current sensor, open phase, parameter drift) change what the emulator measures or
+simulates. Each injection is counted; the receiver's own checks (AUTOSAR E2E states, timing
+monitors, lost and late commands) count the detections, and ``report.json`` puts both side by
+side (:func:`fault_table`).
 
-A fault's signature in the receiver (what "detected" counts):
+A wire fault's signature in the receiver (what "detected" counts):
 
 - drop, burst_loss: frames not sent / frames found missing from counter gaps (E2E ``lost``)
 - duplicate: extra copies sent / REPEATED
@@ -20,25 +23,72 @@ A fault's signature in the receiver (what "detected" counts):
 
 For drop, burst_loss, duplicate, reorder, corrupt, wrong_counter and wrong_crc on protected
 frames detected equals injected (tests/test_faults.py); a burst stays below 15 frames, the
-counter's range. Plant faults (encoder, current sensor, open phase, parameter drift) change what
-the emulator measures or simulates; their ``detected`` is null: nothing on the wire says so.
+counter's range. A plant fault's ``detected`` is null: nothing on the wire says so.
+
+All state is per run: a :class:`WireFaults` or :class:`PlantFaults` belongs to one node.
 """
 
 from __future__ import annotations
 
 import heapq
+import math
 import random
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
 
 from drive_hil.errors import ConfigError
-from drive_hil.scenario import PLANT_FAULTS, WIRE_FAULTS, FaultConfig
+from drive_hil.wire.e2e import COUNTER_MODULO, protect
+from drive_hil.wire.protocol import Protocol
 
-if TYPE_CHECKING:
-    from drive_hil.scenario import Scenario
+WIRE_FAULTS = ("drop", "delay", "duplicate", "reorder", "corrupt", "wrong_counter", "wrong_crc",
+               "burst_loss", "silence")
+#: plant fault kind -> the part of the emulator it acts on (its ``target``)
+PLANT_FAULTS = {"stuck_encoder": "encoder", "encoder_noise": "encoder",
+                "encoder_offset": "encoder", "current_sensor_gain": "currents",
+                "current_sensor_offset": "currents", "open_phase": "plant",
+                "parameter_drift": "plant"}
+SENSOR_FAULTS = ("stuck_encoder", "encoder_noise", "encoder_offset", "current_sensor_gain",
+                 "current_sensor_offset")
 
-SENSOR_MESSAGES = ("EncoderSample", "PhaseCurrents", "EmulatorStatus")
-COMMAND_MESSAGES = ("VoltageCommand", "ControllerEstimates", "DriveRequest")
-PLANT_TARGETS = ("encoder", "currents", "plant")
+SENSOR_MESSAGES = (Protocol.ENCODER, Protocol.CURRENTS, Protocol.STATUS)
+COMMAND_MESSAGES = (Protocol.COMMAND, Protocol.ESTIMATES, Protocol.REQUEST)
+
+
+def _choice(*values: str) -> dict[str, Any]:
+    return {"choices": values}
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """One ``[[faults]]`` table: what, where, when, how much."""
+
+    kind: str = field(default="drop", metadata=_choice(*WIRE_FAULTS, *PLANT_FAULTS))
+    #: a message name, ``sensor`` / ``command`` (a whole direction) for wire faults; the
+    #: sensor (``encoder``, ``currents``) or ``plant`` for plant faults
+    target: str = "sensor"
+    start_s: float = field(default=0.0, metadata={"min": 0.0})
+    end_s: float = math.inf
+    #: drop: per frame; corrupt, duplicate, reorder, wrong_counter, wrong_crc, delay: per frame
+    probability: float = field(default=1.0, metadata={"min": 0.0, "max": 1.0})
+    #: delay: how long a frame is held (wall time)
+    delay_s: float = field(default=0.0, metadata={"min": 0.0})
+    #: burst_loss: frames lost in one burst (below 15, the E2E counter's range)
+    count: int = field(default=1, metadata={"min": 1, "max": 13})
+    #: burst_loss: one burst every interval_s from start_s
+    interval_s: float = field(default=math.inf, metadata={"min": 0.0, "exclusive": True})
+    #: corrupt: XOR mask applied to payload byte ``byte``
+    mask: int = field(default=0x10, metadata={"min": 1, "max": 255})
+    byte: int = field(default=3, metadata={"min": 1, "max": 7})
+    #: plant faults: offset [rad or A], gain factor, noise std [rad], drift rate [1/s]
+    value: float = 0.0
+    #: current_sensor_* and open_phase: phase a, b, c (or all)
+    phase: str = field(default="a", metadata=_choice("a", "b", "c", "all"))
+    #: parameter_drift: which parameter drifts (relative rate ``value`` per second)
+    parameter: str = field(default="r_s", metadata=_choice("r_s", "psi_m"))
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
 
 
 def targets_of(f: FaultConfig) -> tuple[str, ...]:
@@ -53,37 +103,40 @@ def direction_of(f: FaultConfig) -> str:
     return "sensor" if targets_of(f)[0] in SENSOR_MESSAGES else "command"
 
 
-def validate_faults(sc: Scenario) -> None:
-    for i, f in enumerate(sc.faults):
+def validate_faults(faults: tuple[FaultConfig, ...]) -> None:
+    """The checks no single field can make (a :class:`ConfigError` naming the fault)."""
+    for i, f in enumerate(faults):
         where = f"faults[{i}] ({f.kind})"
         if f.end_s <= f.start_s:
             raise ConfigError(f"{where}: end_s must be after start_s")
         if f.kind in WIRE_FAULTS:
-            ok = f.target in ("sensor", "command", *SENSOR_MESSAGES, *COMMAND_MESSAGES)
-            if not ok:
+            if f.target not in ("sensor", "command", *SENSOR_MESSAGES, *COMMAND_MESSAGES):
                 raise ConfigError(f"{where}: target {f.target!r} is not a message name, "
                                   "'sensor' or 'command'")
             if f.kind == "delay" and f.delay_s <= 0:
                 raise ConfigError(f"{where}: delay needs delay_s > 0")
-        elif f.kind in PLANT_FAULTS:
-            want = {"stuck_encoder": "encoder", "encoder_noise": "encoder",
-                    "encoder_offset": "encoder", "current_sensor_gain": "currents",
-                    "current_sensor_offset": "currents", "open_phase": "plant",
-                    "parameter_drift": "plant"}[f.kind]
+        else:
+            want = PLANT_FAULTS[f.kind]
             if f.target not in (want, "sensor", "plant"):
                 raise ConfigError(f"{where}: target must be {want!r}")
             if f.kind == "open_phase" and f.phase == "all":
                 raise ConfigError(f"{where}: open_phase takes one phase (a, b or c)")
 
 
+# ------------------------------------------------------------------------------ wire faults
+
+
 class WireFaults:
     """The wire faults of one sending node. ``sent(name, data, now_s, wall_s)`` returns the
     payloads to put on the bus now (possibly none, possibly several); ``due(wall_s)`` the
-    delayed ones whose time has come. Simulated time decides when a fault is active."""
+    delayed ones whose time has come. Simulated time decides when a fault is active.
+    ``frame_ids`` (message name -> CAN ID) re-protects a frame whose counter is shifted."""
 
-    def __init__(self, faults: tuple[FaultConfig, ...], direction: str, seed: int) -> None:
+    def __init__(self, faults: tuple[FaultConfig, ...], direction: str, seed: int,
+                 frame_ids: dict[str, int]) -> None:
         self.faults = [(i, f) for i, f in enumerate(faults)
                        if f.kind in WIRE_FAULTS and direction_of(f) == direction]
+        self.frame_ids = dict(frame_ids)
         self.injected = dict.fromkeys(range(len(faults)), 0)
         self.rng = random.Random(seed * 7919 + (1 if direction == "sensor" else 2))
         self._held: dict[tuple[int, str], bytes] = {}  # reorder: frame waiting for its successor
@@ -98,7 +151,7 @@ class WireFaults:
         for i, f in self.faults:
             if name not in targets_of(f):
                 continue
-            if not (f.start_s <= now_s < f.end_s):
+            if not f.active(now_s):
                 held = self._held.pop((i, name), None)
                 if held is not None:  # the window closed on a held frame: release it late
                     out.append((name, held))
@@ -156,12 +209,20 @@ class WireFaults:
                 res.append((name, bytes(b)))
             elif k == "wrong_counter":
                 self.injected[i] += 1
-                res.append((name, _with_counter_shift(data, name, 7)))
+                res.append((name, self._counter_shifted(data, name, 7)))
             elif k == "delay":
                 self.injected[i] += 1
                 self._seq += 1
                 heapq.heappush(self._delayed, (wall_s + f.delay_s, self._seq, name, data))
         return res
+
+    def _counter_shifted(self, data: bytes, name: str, shift: int) -> bytes:
+        """The same payload with the E2E counter moved ahead and a valid CRC."""
+        b = bytearray(data)
+        c = ((b[1] & 0x0F) + shift) % COUNTER_MODULO
+        b[1] = (b[1] & 0xF0) | c
+        protect(b, self.frame_ids[name])
+        return bytes(b)
 
     def due(self, wall_s: float) -> list[tuple[str, bytes]]:
         out = []
@@ -171,23 +232,68 @@ class WireFaults:
         return out
 
 
-_FRAME_IDS: dict[str, int] = {}
+# ----------------------------------------------------------------------------- plant faults
 
 
-def _with_counter_shift(data: bytes, name: str, shift: int) -> bytes:
-    """The same payload with the E2E counter moved ahead and a valid CRC."""
-    from drive_hil.wire.e2e import COUNTER_MODULO, protect
+class PlantFaults:
+    """The plant faults of one emulator run: sensor faults on the raw encoder count and phase
+    currents, and plant faults (open phase, parameter drift) on the adapter."""
 
-    b = bytearray(data)
-    c = ((b[1] & 0x0F) + shift) % COUNTER_MODULO
-    b[1] = (b[1] & 0xF0) | c
-    fid = _FRAME_IDS[name]
-    protect(b, fid)
-    return bytes(b)
+    def __init__(self, faults: tuple[FaultConfig, ...], seed: int) -> None:
+        self.faults = [(i, f) for i, f in enumerate(faults) if f.kind in PLANT_FAULTS]
+        self.sensor_faults = [(i, f) for i, f in self.faults if f.kind in SENSOR_FAULTS]
+        self.injected = dict.fromkeys(range(len(faults)), 0)
+        self.rng = random.Random(seed)
+        self._stuck_counts: dict[int, int] = {}
+        self.active = bool(self.faults)
+
+    def sensors(self, t: float, counts: int, resolution: float, modulo: int,
+                currents: tuple[float, float, float]) -> tuple[int, tuple[float, float, float]]:
+        """The encoder count (``modulo`` counts per turn of ``resolution`` rad) and the phase
+        currents as the faulty sensors report them at time t."""
+        ia, ib, ic = currents
+        for i, f in self.sensor_faults:
+            if not f.active(t):
+                self._stuck_counts.pop(i, None)
+                continue
+            k = f.kind
+            if k == "stuck_encoder":
+                counts = self._stuck_counts.setdefault(i, counts)
+            elif k == "encoder_noise":
+                counts = round(counts + self.rng.gauss(0.0, f.value) / resolution) % modulo
+            elif k == "encoder_offset":
+                counts = round(counts + f.value / resolution) % modulo
+            else:
+                g = f.value if k == "current_sensor_gain" else 1.0
+                o = f.value if k == "current_sensor_offset" else 0.0
+                if f.phase in ("a", "all"):
+                    ia = ia * g + o
+                if f.phase in ("b", "all"):
+                    ib = ib * g + o
+                if f.phase in ("c", "all"):
+                    ic = ic * g + o
+            self.injected[i] += 1
+        return counts, (ia, ib, ic)
+
+    def plant(self, adapter: Any, x: tuple[float, ...], t: float
+              ) -> tuple[tuple[float, ...], Callable[..., Any] | None]:
+        """Open phases and parameter drift at time t: the state (an open phase's current may
+        be forced) and a new stepper where the parameters changed (else None)."""
+        step = None
+        for i, f in self.faults:
+            if not f.active(t):
+                continue
+            if f.kind == "open_phase":
+                x = adapter.open_phase(x, f.phase)
+                self.injected[i] += 1
+            elif f.kind == "parameter_drift":
+                adapter.drift(f.parameter, 1.0 + f.value * (t - f.start_s))
+                step = adapter.stepper()
+                self.injected[i] += 1
+        return x, step
 
 
-def register_ids(ids: dict[str, int]) -> None:
-    _FRAME_IDS.update(ids)
+# -------------------------------------------------------------------------------- detection
 
 
 def detected(f: FaultConfig, e2e: dict[str, dict[str, int]], extra: dict[str, Any]) -> int:
@@ -208,3 +314,32 @@ def detected(f: FaultConfig, e2e: dict[str, dict[str, int]], extra: dict[str, An
         late = sum(extra.get("late_intervals", {}).get(m, 0) for m in msgs)
         return late or int(extra.get("lost_or_late_commands", 0))
     return 0
+
+
+def fault_table(faults: tuple[FaultConfig, ...], emu: dict[str, Any],
+                ctrl: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """One entry per configured fault: injected by the sender, detected by the receiver."""
+    out = []
+    c = ctrl or {}
+    for i, f in enumerate(faults):
+        key = str(i)
+        injected = (int(emu.get("faults_injected", {}).get(key, 0))
+                    + int(c.get("faults_injected", {}).get(key, 0)))
+        entry: dict[str, Any] = {"kind": f.kind, "target": f.target, "start_s": f.start_s,
+                                 "end_s": f.end_s if math.isfinite(f.end_s) else None,
+                                 "injected": injected, "detected": None}
+        if f.kind in WIRE_FAULTS:
+            direction = direction_of(f)
+            receiver = c if direction == "sensor" else emu
+            timing = receiver.get("timing", {})
+            extra = {
+                "timeouts": {m: t.get("no_new_data", 0) for m, t in timing.items()},
+                "late_intervals": {m: t.get("late", 0) for m, t in timing.items()},
+                "lost": emu["commands"]["lost"] if direction == "command"
+                else c.get("incomplete_samples", 0),
+                "lost_or_late_commands": emu["commands"]["lost"] + emu["commands"]["late"],
+            }
+            entry["direction"] = direction
+            entry["detected"] = detected(f, receiver.get("e2e", {}), extra)
+        out.append(entry)
+    return out

@@ -20,9 +20,10 @@ from typing import Any
 import can
 import numpy as np
 
+from drive_hil import motors
+from drive_hil.config import Scenario
 from drive_hil.errors import BusSpecError, LeakRefused
 from drive_hil.host import netns
-from drive_hil.scenario import Scenario
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_bus, receive_filters
 from drive_hil.wire.protocol import Protocol
 
@@ -72,12 +73,10 @@ def _filters(sc: Scenario, role: str) -> dict[str, Any]:
 
 def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
                          progress: bool, standalone: bool = False) -> int:
-    from emulator.node import EmulatorNode
-
     out.mkdir(parents=True, exist_ok=True)
     bus = open_bus(spec, lan=lan, **_filters(sc, "emulator"))
     try:
-        result = EmulatorNode(sc, bus, progress=progress).run()
+        result = motors.emulator_node(sc, bus, progress=progress).run()
     finally:
         bus.shutdown()
     summary = result.summary()
@@ -102,12 +101,10 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
 
 
 def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) -> int:
-    from controller.node import ControllerNode
-
     out.mkdir(parents=True, exist_ok=True)
     bus = open_bus(spec, lan=lan, **_filters(sc, "controller"))
     try:
-        result = ControllerNode(sc, bus).run()
+        result = motors.controller_node(sc, bus).run()
     finally:
         bus.shutdown()
     summary = result.summary()

@@ -1,9 +1,10 @@
 """Scenario files: TOML with a strict schema, dotted ``--set`` overrides.
 
-Every table and key is declared here as a frozen dataclass; an unknown key, a wrong type or
-an out-of-range value is a :class:`ConfigError` naming the key. ``--set a.b=VALUE`` takes a
-TOML value (``--set run.duration_s=0.5``, ``--set load.kind="step"``); a bare word that is
-not valid TOML is taken as a string (``--set load.kind=step``).
+Every table and key is declared as a frozen dataclass (:mod:`drive_hil.config`; the motor's
+table is its kind's parameter dataclass, found in the motor registry); an unknown key, a wrong
+type or an out-of-range value is a :class:`ConfigError` naming the key. ``--set a.b=VALUE``
+takes a TOML value (``--set run.duration_s=0.5``, ``--set load.kind="step"``); a bare word that
+is not valid TOML is taken as a string (``--set load.kind=step``).
 """
 
 from __future__ import annotations
@@ -13,301 +14,16 @@ import math
 import tomllib
 import types
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controller.laws.pmsm_mras import MrasGains, ObserverGains
+from drive_hil import motors
+from drive_hil.config import MotorConfig, Scenario
 from drive_hil.errors import ConfigError
-from emulator.plant.pmsm import PmsmParams
-from emulator.plant.srm import SrmParams
+from drive_hil.faults import validate_faults
+from drive_hil.wire.protocol import Protocol
 
-__all__ = ["Scenario", "apply_overrides", "load_scenario"]
-
-
-def _choice(*values: str) -> dict[str, Any]:
-    return {"choices": values}
-
-
-def _pos() -> dict[str, Any]:
-    return {"min": 0.0, "exclusive": True}
-
-
-def _nonneg() -> dict[str, Any]:
-    return {"min": 0.0}
-
-
-WIRE_FAULTS = ("drop", "delay", "duplicate", "reorder", "corrupt", "wrong_counter", "wrong_crc",
-               "burst_loss", "silence")
-PLANT_FAULTS = ("stuck_encoder", "encoder_noise", "encoder_offset", "current_sensor_gain",
-                "current_sensor_offset", "open_phase", "parameter_drift")
-
-
-@dataclass(frozen=True)
-class FaultConfig:
-    """One ``[[faults]]`` table: what, where, when, how much."""
-
-    kind: str = field(default="drop", metadata=_choice(*WIRE_FAULTS, *PLANT_FAULTS))
-    #: a message name, ``sensor`` / ``command`` (a whole direction) for wire faults; the
-    #: sensor (``encoder``, ``currents``) or ``plant`` for plant faults
-    target: str = "sensor"
-    start_s: float = field(default=0.0, metadata=_nonneg())
-    end_s: float = math.inf
-    #: drop: per frame; corrupt, duplicate, reorder, wrong_counter, wrong_crc, delay: per frame
-    probability: float = field(default=1.0, metadata={"min": 0.0, "max": 1.0})
-    #: delay: how long a frame is held (wall time)
-    delay_s: float = field(default=0.0, metadata=_nonneg())
-    #: burst_loss: frames lost in one burst (below 15, the E2E counter's range)
-    count: int = field(default=1, metadata={"min": 1, "max": 13})
-    #: burst_loss: one burst every interval_s from start_s
-    interval_s: float = field(default=math.inf, metadata=_pos())
-    #: corrupt: XOR mask applied to payload byte ``byte``
-    mask: int = field(default=0x10, metadata={"min": 1, "max": 255})
-    byte: int = field(default=3, metadata={"min": 1, "max": 7})
-    #: plant faults: offset [rad or A], gain factor, noise std [rad], drift rate [1/s]
-    value: float = 0.0
-    #: current_sensor_* and open_phase: phase a, b, c (or all)
-    phase: str = field(default="a", metadata=_choice("a", "b", "c", "all"))
-    #: parameter_drift: which parameter drifts (relative rate ``value`` per second)
-    parameter: str = field(default="r_s", metadata=_choice("r_s", "psi_m"))
-
-
-@dataclass(frozen=True)
-class TimingConfig:
-    """CANoe-style cycle-time checks (real-time mode), driven by each message's cycle."""
-
-    #: relative bound: an interval outside (1 +- rel_tolerance) x cycle is a violation
-    rel_tolerance: float = field(default=0.5, metadata={"min": 0.0, "max": 10.0})
-    #: absolute bounds on the interval [s] (absent: not checked)
-    abs_min_s: float | None = None
-    abs_max_s: float | None = None
-    #: no new data for this many cycles is a timeout
-    timeout_cycles: int = field(default=3, metadata={"min": 1})
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    mode: str = field(default="lockstep", metadata=_choice("lockstep", "realtime"))
-    control_period_s: float = field(default=1e-4, metadata=_pos())
-    duration_s: float = field(default=0.5, metadata=_pos())
-    axis: int = field(default=0, metadata={"min": 0, "max": 7})
-    #: lockstep: longest wait for the command answering one sample
-    command_timeout_s: float = field(default=0.2, metadata=_pos())
-    #: consecutive periods without a valid command before the latched safe state
-    watchdog_periods: int = field(default=20, metadata={"min": 1, "max": 2000})
-    #: longest wait for the first command (the controller may start after the emulator)
-    startup_timeout_s: float = field(default=15.0, metadata=_pos())
-    #: controller: longest silence of the emulator before it gives up
-    peer_timeout_s: float = field(default=3.0, metadata=_pos())
-    status_period_s: float = field(default=0.01, metadata=_pos())
-    #: real time: busy-wait this long before each tick for a precise start (costs CPU)
-    spin_us: float = field(default=0.0, metadata={"min": 0.0, "max": 10000.0})
-    log_file: str = "frames.blf"
-    seed: int = 1
-    #: each node asks the bus for its own axis's frames only (python-can ``set_filters``).
-    #: On socketcan the kernel applies them: other axes' and unknown frames never reach
-    #: Python, so per-axis cost stays flat, and they are not counted. Elsewhere python-can
-    #: filters after receiving (same counts, no saving).
-    receive_filters: bool = False
-
-
-@dataclass(frozen=True)
-class PmsmTable:
-    r_s: float = PmsmParams.r_s
-    l_d: float = PmsmParams.l_d
-    l_q: float = PmsmParams.l_q
-    psi_m: float = PmsmParams.psi_m
-    n_p: int = PmsmParams.n_p
-    j: float = PmsmParams.j
-    b: float = PmsmParams.b
-
-    def params(self) -> PmsmParams:
-        try:
-            return PmsmParams(**dataclasses.asdict(self))
-        except ValueError as exc:
-            raise ConfigError(f"motor.pmsm: {exc}") from exc
-
-
-@dataclass(frozen=True)
-class SrmTable:
-    n_r: int = SrmParams.n_r
-    r: float = SrmParams.r
-    psi_s: float = SrmParams.psi_s
-    a0: float = SrmParams.a0
-    a1: float = SrmParams.a1
-    a2: float = SrmParams.a2
-    a3: float = SrmParams.a3
-    j: float = SrmParams.j
-    b: float = SrmParams.b
-    #: a2 = a3 = 0: the plant is exactly the controller's model (convergence tests)
-    matched: bool = False
-
-    def params(self) -> SrmParams:
-        d = dataclasses.asdict(self)
-        matched = d.pop("matched")
-        try:
-            p = SrmParams(**d)
-        except ValueError as exc:
-            raise ConfigError(f"motor.srm: {exc}") from exc
-        return p.matched if matched else p
-
-
-@dataclass(frozen=True)
-class MotorConfig:
-    kind: str = field(default="pmsm", metadata=_choice("pmsm", "srm"))
-    pmsm: PmsmTable = field(default_factory=PmsmTable)
-    srm: SrmTable = field(default_factory=SrmTable)
-
-
-@dataclass(frozen=True)
-class PlantConfig:
-    substeps: int = field(default=2, metadata={"min": 1, "max": 1000})
-    v_dc: float = field(default=300.0, metadata=_pos())
-    initial_speed_rpm: float = 0.0
-    #: the drive's own protection: trip to the safe state above these
-    max_current_a: float = field(default=30.0, metadata=_pos())
-    max_speed_rpm: float = field(default=6000.0, metadata=_pos())
-
-
-@dataclass(frozen=True)
-class LoadConfig:
-    kind: str = field(default="none", metadata=_choice("none", "constant", "step", "random"))
-    #: constant and step: the torque [N m]; step: applied from start_s on
-    torque_nm: float = 0.0
-    start_s: float = field(default=0.0, metadata=_nonneg())
-    #: the load ends here (inf: never)
-    end_s: float = math.inf
-    #: random: uniform in mean_nm +- bound_nm, a new value every hold_s
-    mean_nm: float = 0.0
-    bound_nm: float = field(default=0.0, metadata=_nonneg())
-    hold_s: float = field(default=0.01, metadata=_pos())
-
-
-@dataclass(frozen=True)
-class ReferenceConfig:
-    kind: str = field(default="step", metadata=_choice("step", "ramp", "trapezoid"))
-    speed_rpm: float = 600.0
-    start_s: float = field(default=0.0, metadata=_nonneg())
-    #: ramp and trapezoid: time from 0 to speed_rpm
-    ramp_s: float = field(default=0.05, metadata=_pos())
-    #: trapezoid: time at speed_rpm before ramping back down to 0
-    hold_s: float = field(default=0.1, metadata=_nonneg())
-    i_d_a: float = 0.0
-
-
-@dataclass(frozen=True)
-class EstimateConfig:
-    """Seed 001's estimators; each can be switched off on its own."""
-
-    load: bool = False  # MRAS load torque (eqs. 13-15)
-    flux: bool = False  # psi_m from the current observer (eq. 20)
-    resistance: bool = False  # r_s from the current observer (eq. 21)
-    #: initial estimates (absent: the controller model's values; T_L: 0)
-    r_s0: float | None = None
-    psi_m0: float | None = None
-    t_load0: float = 0.0
-    #: MRAS PI gains on v' b (eq. 15); defaults and their reasoning: MrasGains
-    k_tp: float = field(default=MrasGains.k_tp, metadata=_nonneg())
-    k_ti: float = field(default=MrasGains.k_ti, metadata=_nonneg())
-    #: current observer pole shift and the PI gains of eqs. 20-21: ObserverGains
-    g: float = field(default=ObserverGains.g, metadata=_nonneg())
-    k_fp: float = field(default=ObserverGains.k_fp, metadata=_nonneg())
-    k_fi: float = field(default=ObserverGains.k_fi, metadata=_nonneg())
-    k_rp: float = field(default=ObserverGains.k_rp, metadata=_nonneg())
-    k_ri: float = field(default=ObserverGains.k_ri, metadata=_nonneg())
-    publish_period_s: float = field(default=1e-3, metadata=_pos())
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    law: str = field(default="iol", metadata=_choice("iol"))
-    #: outer linear law of seed 001 eq. 10: s^2 + k_w2 s + k_w1 (and k_id for i_d)
-    k_w1: float = field(default=10000.0, metadata=_nonneg())
-    k_w2: float = field(default=140.0, metadata=_nonneg())
-    #: integral of the speed error (removes the load's steady error until T_L is estimated)
-    k_w0: float = field(default=2.0e5, metadata=_nonneg())
-    k_id: float = field(default=1000.0, metadata=_nonneg())
-    #: integral of the i_d error (not in the paper; for periods well above 0.1 ms)
-    k_id0: float = field(default=0.0, metadata=_nonneg())
-    #: rotor advance used in the inverse Park transform, in control periods (absent: 0.5 in
-    #: lockstep, where a command acts at once, 1.5 in real time, where it acts a period later)
-    angle_advance_periods: float | None = None
-    #: real time: the compute budget per sample (absent: half a control period)
-    compute_budget_s: float | None = None
-    #: after the emulator reports its safe state, ask it to reset after this long (absent:
-    #: never; the safe state then lasts to the end of the run)
-    reset_after_s: float | None = None
-    #: SRM (seed 000): commutation, update law, current gain K_I [1/s], speed-law bandwidths
-    #: lambda_p, lambda_w [rad/s] (eq. 8), current command limit, balanced overlap
-    commutator: str = field(default="simple", metadata=_choice("simple", "balanced"))
-    update_law: str = field(default="known", metadata=_choice(
-        "known", "lyapunov", "gradient", "normalized_gradient", "least_squares", "ls_forgetting"))
-    #: SRM adaptive laws: the adaptation gain (absent: the law's default) and how wrong the
-    #: controller's model starts (0.2: r, J, B 20 % high, c0 20 % low, c1 10 % low)
-    adapt_gain: float | None = field(default=None, metadata=_nonneg())
-    model_error: float = field(default=0.0, metadata={"min": -0.5, "max": 0.5})
-    #: SRM adaptive laws: gain on the integral of the speed error added to eq. 21 [1/s^3]
-    #: (not in the seed: it removes the steady speed error that a model mismatch leaves
-    #: under load; 0 is the law as printed). Below K_a K_w for stability.
-    k_e0: float = field(default=0.0, metadata=_nonneg())
-    #: SRM ls_forgetting: the forgetting factor lambda of eq. 34 [1/s]
-    forgetting: float = field(default=0.5, metadata=_nonneg())
-    k_i: float = field(default=2000.0, metadata=_pos())
-    lambda_p: float = field(default=40.0, metadata=_pos())
-    lambda_w: float = field(default=40.0, metadata=_pos())
-    i_max: float = field(default=50.0, metadata=_pos())
-    overlap_deg: float = field(default=60.0, metadata={"min": 1.0, "max": 60.0})
-    #: the controller's model of the motor (defaults: the plant's own values)
-    model: PmsmTable | None = None
-    estimate: EstimateConfig = field(default_factory=EstimateConfig)
-
-
-@dataclass(frozen=True)
-class CriteriaConfig:
-    speed_final_error_rpm: float = field(default=1.0, metadata=_pos())
-    i_d_final_error_a: float = field(default=0.05, metadata=_pos())
-    speed_rms_error_rpm: float = field(default=math.inf, metadata=_pos())
-    lost_frames: int = field(default=0, metadata={"min": 0})
-    #: real time: deadline misses (commands late or missing) per cycle at most
-    miss_rate: float = field(default=math.inf, metadata=_nonneg())
-    #: a run that enters the safe state (and, in real time, leaves it) may still pass
-    safe_state_allowed: bool = False
-    #: every enabled estimate ends within this relative error of the truth
-    estimate_rel_error: float = field(default=math.inf, metadata=_pos())
-    #: the final errors are averaged over this last part of the run
-    final_window_s: float = field(default=0.02, metadata=_pos())
-    #: SRM: torque ripple at most (definition: drive_hil/report.py torque_ripple) and its window
-    torque_ripple: float = field(default=math.inf, metadata=_pos())
-    ripple_window_s: float = field(default=0.02, metadata=_pos())
-
-
-@dataclass(frozen=True)
-class Scenario:
-    name: str = "scenario"
-    description: str = ""
-    run: RunConfig = field(default_factory=RunConfig)
-    motor: MotorConfig = field(default_factory=MotorConfig)
-    plant: PlantConfig = field(default_factory=PlantConfig)
-    load: LoadConfig = field(default_factory=LoadConfig)
-    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
-    criteria: CriteriaConfig = field(default_factory=CriteriaConfig)
-    timing: TimingConfig = field(default_factory=TimingConfig)
-    faults: tuple[FaultConfig, ...] = ()
-    source: str = field(default="", metadata={"internal": True})
-
-    @property
-    def cycles(self) -> int:
-        return max(1, round(self.run.duration_s / self.run.control_period_s))
-
-    def plant_params(self) -> PmsmParams:
-        return self.motor.pmsm.params()
-
-    def srm_params(self) -> SrmParams:
-        return self.motor.srm.params()
-
-    def controller_model(self) -> PmsmParams:
-        return (self.controller.model or self.motor.pmsm).params()
+__all__ = ["Scenario", "apply_overrides", "load_scenario", "scenario_from_dict"]
 
 
 # ------------------------------------------------------------------------------- loading
@@ -344,6 +60,8 @@ def _convert(value: Any, typ: Any, path: str) -> Any:
     if typ is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{path}: expected true or false, got {value!r}")
+        return value
+    if typ is Any:
         return value
     if typ is str:
         if not isinstance(value, str):
@@ -422,15 +140,70 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
         raise ConfigError(f"scenario {p} is not valid TOML: {exc}") from exc
     data.setdefault("name", p.stem)
     apply_overrides(data, overrides or [])
+    return dataclasses.replace(scenario_from_dict(data), source=str(p))
+
+
+def scenario_from_dict(data: dict[str, Any]) -> Scenario:
+    """A validated :class:`Scenario` from a TOML-shaped dict (overrides already applied)."""
+    data = dict(data)
+    motor_data = data.pop("motor", {})
+    if not isinstance(motor_data, dict):
+        raise ConfigError(f"motor: expected a table, got {motor_data!r}")
+    controller = data.get("controller", {})
+    model_data = None
+    if isinstance(controller, dict) and "model" in controller:
+        controller = dict(controller)
+        model_data = controller.pop("model")
+        data["controller"] = controller
     sc = _build(Scenario, data, "")
+    motor = _motor(motor_data)
+    model = None
+    if model_data is not None:
+        model = motors.get(motor.kind).params_from(
+            _table(motor.kind, model_data, "controller.model"), "controller.model")
+    sc = dataclasses.replace(sc, motor=motor,
+                             controller=dataclasses.replace(sc.controller, model=model))
     _cross_check(sc)
-    return dataclasses.replace(sc, source=str(p))
+    return sc
+
+
+def _table(kind: str, value: Any, path: str) -> Any:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path}: expected a table, got {value!r}")
+    try:
+        return _build(motors.get(kind).table, value, path)
+    except (TypeError, ValueError) as exc:  # the parameter dataclass's own checks
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def _motor(data: dict[str, Any]) -> MotorConfig:
+    """``[motor]``: ``kind`` and one ``[motor.<kind>]`` table per kind, each validated by its
+    kind's table dataclass; the selected kind's becomes the parameters."""
+    known = motors.names()
+    kind = data.get("kind", MotorConfig.kind)
+    if not isinstance(kind, str) or kind not in known:
+        raise ConfigError(f"motor.kind: {kind!r} is not one of {', '.join(known)}")
+    tables = {}
+    for key, value in data.items():
+        if key == "kind":
+            continue
+        if key not in known:
+            raise ConfigError(f"unknown key {key} in [motor]; known: kind, {', '.join(known)}")
+        tables[key] = _table(key, value, f"motor.{key}")
+    mk = motors.get(kind)
+    table = tables.get(kind) or mk.table()
+    params = mk.params_from(table, f"motor.{kind}")
+    for other, t in tables.items():  # every table given must be a valid machine
+        motors.get(other).params_from(t, f"motor.{other}")
+    return MotorConfig(kind=kind, params=params)
 
 
 def _cross_check(sc: Scenario) -> None:
     r = sc.run
-    if r.watchdog_periods * 2 >= 4096:
-        raise ConfigError("run.watchdog_periods must stay below 2048 (12-bit sequence numbers)")
+    modulo = Protocol(r.axis).seq_modulo
+    if r.watchdog_periods * 2 >= modulo:
+        raise ConfigError(f"run.watchdog_periods must stay below {modulo // 2} (the sequence "
+                          f"numbers count modulo {modulo})")
     if r.status_period_s < r.control_period_s:
         raise ConfigError("run.status_period_s must be at least run.control_period_s")
     if sc.cycles > 50_000_000:
@@ -438,16 +211,5 @@ def _cross_check(sc: Scenario) -> None:
     suffix = Path(r.log_file).suffix.lower()
     if suffix not in (".blf", ".asc", ".log", ".mf4", ".csv", ".trc"):
         raise ConfigError(f"run.log_file: unsupported log format {suffix!r} (blf, asc, log, mf4)")
-    c = sc.controller
-    k_a, k_w = c.lambda_p + c.lambda_w, c.lambda_p * c.lambda_w
-    if c.k_e0 >= k_a * k_w:
-        # s^3 + K_a s^2 + K_w s + K_e0 is stable only for K_e0 < K_a K_w (Routh)
-        raise ConfigError(f"controller.k_e0 = {c.k_e0:g} makes the SRM speed loop unstable: "
-                          f"it must stay below (lambda_p + lambda_w) lambda_p lambda_w = "
-                          f"{k_a * k_w:g}")
-    sc.plant_params()
-    sc.controller_model()
-    sc.srm_params()
-    from drive_hil.faults import validate_faults
-
-    validate_faults(sc)
+    motors.get(sc.motor.kind).check(sc)
+    validate_faults(sc.faults)

@@ -8,7 +8,7 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Clock", "FakeClock", "MonotonicClock", "percentiles_us"]
+__all__ = ["Clock", "CycleMonitor", "MonotonicClock", "histogram_us", "percentiles_us"]
 
 
 class Clock(Protocol):
@@ -25,22 +25,6 @@ class MonotonicClock:
 
     def wall_s(self) -> float:
         return time.time()
-
-
-class FakeClock:
-    """A clock that only moves when told to (tests)."""
-
-    def __init__(self, start_ns: int = 0) -> None:
-        self.t_ns = start_ns
-
-    def now_ns(self) -> int:
-        return self.t_ns
-
-    def wall_s(self) -> float:
-        return self.t_ns * 1e-9
-
-    def advance(self, seconds: float) -> None:
-        self.t_ns += round(seconds * 1e9)
 
 
 def percentiles_us(samples_ns: Sequence[int] | np.ndarray) -> dict[str, float | None]:

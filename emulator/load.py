@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from drive_hil.scenario import LoadConfig
+from drive_hil.config import LoadConfig
 
 
 class LoadProfile:

@@ -1,4 +1,4 @@
-"""The emulator node: the plant (PMSM or SRM) behind CAN, in lockstep or in real time.
+"""The emulator node: a plant (any motor kind's adapter) behind CAN, in lockstep or in real time.
 
 Lockstep: for each control period k the node publishes EncoderSample k and PhaseCurrents k,
 waits (bounded, ``run.command_timeout_s``) for the VoltageCommand answering k, then integrates
@@ -22,10 +22,7 @@ and record every frame sent and received (not the node's own echoes).
 from __future__ import annotations
 
 import ctypes
-import enum
 import gc
-import math
-import random
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,34 +30,15 @@ from typing import Any
 import can
 import numpy as np
 
-from drive_hil.faults import WireFaults, register_ids
-from drive_hil.scenario import PLANT_FAULTS, FaultConfig, Scenario
+from drive_hil.config import Scenario
+from drive_hil.faults import PlantFaults, WireFaults
 from drive_hil.timing import Clock, CycleMonitor, MonotonicClock, histogram_us, percentiles_us
-from drive_hil.wire.bus import set_receive_filters
-from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus
-from drive_hil.wire.protocol import SEQ_MODULO, Protocol, seq_delta
-from emulator.adapters import make_adapter
+from drive_hil.units import RPM, TWO_PI
+from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, accept
+from drive_hil.wire.frames import FLAG_ERROR, FLAG_REMOTE, FOREIGN, Frame, FrameLink, as_link
+from drive_hil.wire.protocol import Protocol
+from emulator.adapters import PlantAdapter
 from emulator.load import LoadProfile
-
-TWO_PI = 2.0 * math.pi
-RPM = TWO_PI / 60.0
-RESET_FAULT = 1
-
-
-class DriveState(enum.IntEnum):
-    INIT = 0
-    RUNNING = 1
-    SAFE_STATE = 2
-    FINISHED = 3
-
-
-class FaultCode(enum.IntEnum):
-    NONE = 0
-    COMMAND_TIMEOUT = 1
-    OVERCURRENT = 2
-    OVERSPEED = 3
-    COMMAND_INVALID = 4
-    PEER_LOST = 5
 
 
 @dataclass
@@ -160,28 +138,36 @@ def _set_timer_slack(ns: int) -> None:
 class EmulatorNode:
     """Wraps the plant as a CAN node. Takes any :class:`can.BusABC` and a clock."""
 
-    def __init__(self, scenario: Scenario, bus: can.BusABC, clock: Clock | None = None,
-                 progress: bool = False) -> None:
+    def __init__(self, scenario: Scenario, bus: can.BusABC | FrameLink, plant: PlantAdapter,
+                 clock: Clock | None = None, progress: bool = False) -> None:
         self.sc = scenario
-        self.bus = bus
+        self.link = as_link(bus)
         self.clock = clock or MonotonicClock()
         self.progress = progress
-        self.proto = Protocol(scenario.run.axis)
-        self.plant = make_adapter(scenario)
+        self.proto = p = Protocol(scenario.run.axis)
+        self.S, self.F = p.drive_state, p.fault_code
+        self.plant = plant
         self.load = LoadProfile(scenario.load, scenario.run.seed)
         self.dt = scenario.run.control_period_s
         self.substeps = scenario.plant.substeps
         self.v_dc = scenario.plant.v_dc
         self.i_max = scenario.plant.max_current_a
         self.w_max = scenario.plant.max_speed_rpm * RPM
-        p = self.proto
         self.own_ids = {p.encoder.frame_id, p.currents.frame_id, p.status.frame_id}
         self.other_ids = p.all_axes_ids() - set(p.by_id)
         self.cmd_id = p.command.frame_id
         self.est_id = p.estimates.frame_id
         self.req_id = p.request.frame_id
         if scenario.run.receive_filters:  # as early as the node knows its IDs
-            set_receive_filters(bus, p.emulator_rx_ids())
+            self.link.set_filters(p.emulator_rx_ids())
+        # the command's signals by their DBC names
+        ci = p.command.index
+        self.i_answers, self.i_enable = ci["AnswersSeq"], ci["OutputEnable"]
+        self.i_volts = (ci["Voltage_a"], ci["Voltage_b"], ci["Voltage_c"])
+        status = p.status
+        self.sim_time_max = status.limits["SimTime"][1]
+        self.missed_max = int(status.limits["MissedCommands"][1])
+        self.rx_errors_max = int(status.limits["RxErrors"][1])
         self.e2e = {n: E2EReceiver(max_delta_counter=3)
                     for n in (p.COMMAND, p.ESTIMATES, p.REQUEST)}
         self.rx = RxCounters()
@@ -189,22 +175,17 @@ class EmulatorNode:
         self.counters = dict.fromkeys(p.codecs, 0)
         self.tx = 0
         self.rx_total = 0
-        self.state = DriveState.INIT
-        self.fault = FaultCode.NONE
+        self.state = self.S.INIT
+        self.fault = self.F.NONE
         self.commands_lost = 0
-        self.estimates: list[tuple[float, int, dict[str, float]]] = []
+        self.estimates: list[tuple[float, str, dict[str, float]]] = []
         self.sim_time = 0.0
         self.events: list[dict[str, Any]] = []
         self.reset_requested = False
         self.last_cmd_t = 0.0
-        # faults
-        register_ids({n: c.frame_id for n, c in p.codecs.items()})
-        self.wire = WireFaults(scenario.faults, "sensor", scenario.run.seed)
-        self.plant_faults = [(i, f) for i, f in enumerate(scenario.faults)
-                             if f.kind in PLANT_FAULTS]
-        self.injected = dict.fromkeys(range(len(scenario.faults)), 0)
-        self.rng = random.Random(scenario.run.seed)
-        self._stuck_counts: dict[int, int] = {}
+        self.wire = WireFaults(scenario.faults, "sensor", scenario.run.seed,
+                               {n: c.frame_id for n, c in p.codecs.items()})
+        self.plant_faults = PlantFaults(scenario.faults, scenario.run.seed)
         tm = scenario.timing
         self.cmd_monitor = CycleMonitor(self.dt, tm.rel_tolerance, tm.abs_min_s, tm.abs_max_s,
                                         tm.timeout_cycles)
@@ -224,7 +205,7 @@ class EmulatorNode:
     def _emit(self, fid: int, data: bytes) -> None:
         # stamped as it goes onto the bus: an answer can never seem older than its question
         self.frames.append((self.clock.wall_s(), fid, data, False))
-        self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        self.link.send(fid, data)
         self.tx += 1
 
     def _flush_delayed(self) -> None:
@@ -232,92 +213,45 @@ class EmulatorNode:
             self._emit(self.proto.codecs[nm].frame_id, d)
 
     def _send_sensors(self, seq: int, x: tuple[float, ...], t: float) -> None:
-        enc = self.proto.encoder
-        res = enc.message.get_signal_by_name("RotorAngle").scale
+        p = self.proto
+        res, modulo = p.angle_resolution, p.encoder_counts
         theta, omega = self.plant.angle_speed(x)
         i_a, i_b, i_c = self.plant.phase_currents(x)
-        counts = int((theta % TWO_PI) / res) % 65536  # an encoder truncates to its last count
-        if self.plant_faults:
-            counts, currents = self._sensor_faults(t, counts, res, (i_a, i_b, i_c))
+        counts = int((theta % TWO_PI) / res) % modulo  # an encoder truncates to its last count
+        if self.plant_faults.active:
+            counts, currents = self.plant_faults.sensors(t, counts, res, modulo, (i_a, i_b, i_c))
             i_a, i_b, i_c = currents
-        speed = enc.clamp("RotorSpeed", omega)
-        self._send("EncoderSample", seq, counts * res, speed, 0)
-        cur = self.proto.currents
-        self._send("PhaseCurrents", seq & 0xF, cur.clamp("Current_a", i_a),
+        speed = p.encoder.clamp("RotorSpeed", omega)
+        self._send(p.ENCODER, seq, counts * res, speed, 0)
+        cur = p.currents
+        self._send(p.CURRENTS, seq & p.seq_low_mask, cur.clamp("Current_a", i_a),
                    cur.clamp("Current_b", i_b), cur.clamp("Current_c", i_c))
 
     def _send_status(self, sim_time: float) -> None:
-        self._send("EmulatorStatus", int(self.state), int(self.fault),
-                   min(sim_time, 1677.7215), min(self.commands_lost, 255),
-                   min(self.rx.rejected, 255))
-
-    # ------------------------------------------------------------------ plant faults
-    def _active(self, f: FaultConfig, t: float) -> bool:
-        return f.start_s <= t < f.end_s
-
-    def _sensor_faults(self, t: float, counts: int, res: float,
-                       cur: tuple[float, float, float]) -> tuple[int, tuple[float, float, float]]:
-        ia, ib, ic = cur
-        for i, f in self.plant_faults:
-            if not self._active(f, t):
-                self._stuck_counts.pop(i, None)
-                continue
-            k = f.kind
-            if k == "stuck_encoder":
-                counts = self._stuck_counts.setdefault(i, counts)
-            elif k == "encoder_noise":
-                counts = round(counts + self.rng.gauss(0.0, f.value) / res) % 65536
-            elif k == "encoder_offset":
-                counts = round(counts + f.value / res) % 65536
-            elif k in ("current_sensor_gain", "current_sensor_offset"):
-                g = f.value if k == "current_sensor_gain" else 1.0
-                o = f.value if k == "current_sensor_offset" else 0.0
-                if f.phase in ("a", "all"):
-                    ia = ia * g + o
-                if f.phase in ("b", "all"):
-                    ib = ib * g + o
-                if f.phase in ("c", "all"):
-                    ic = ic * g + o
-            else:
-                continue
-            self.injected[i] += 1
-        return counts, (ia, ib, ic)
-
-    def _plant_faults_step(self, x: tuple[float, ...], t: float) -> tuple[tuple[float, ...], Any]:
-        """Open phases and parameter drift (new parameters, so a new stepper, for this period)."""
-        step = None
-        for i, f in self.plant_faults:
-            if not self._active(f, t):
-                continue
-            if f.kind == "open_phase":
-                x = self.plant.open_phase(x, f.phase)
-                self.injected[i] += 1
-            elif f.kind == "parameter_drift":
-                self.plant.drift(f.parameter, 1.0 + f.value * (t - f.start_s))
-                step = self.plant.stepper()
-                self.injected[i] += 1
-        return x, step
+        self._send(self.proto.STATUS, int(self.state), int(self.fault),
+                   min(sim_time, self.sim_time_max), min(self.commands_lost, self.missed_max),
+                   min(self.rx.rejected, self.rx_errors_max))
 
     # ------------------------------------------------------------------ frames in
-    def _classify(self, msg: can.Message) -> tuple[float, ...] | None:
+    def _classify(self, frame: Frame) -> tuple[float, ...] | None:
         """A valid VoltageCommand of this axis, or None (anything else is counted)."""
-        fid = msg.arbitration_id
-        if fid in self.own_ids and not msg.is_extended_id:
+        ts, fid, data, flags = frame
+        if fid in self.own_ids and not flags & FOREIGN:
             self.rx.own_echo += 1  # udp_multicast loops our own frames back
             return None
         self.rx_total += 1
-        self.frames.append((msg.timestamp, fid, bytes(msg.data), True))
-        if msg.is_error_frame or msg.is_remote_frame:
+        self.frames.append((ts, fid, data, True))
+        if flags & (FLAG_ERROR | FLAG_REMOTE):
             self.rx.error_or_remote += 1
             return None
-        if msg.is_extended_id or msg.is_fd:
+        if flags & FOREIGN:
             self.rx.unknown_id += 1
             return None
         if fid == self.est_id:
-            self._record_estimates(msg)
+            self._record_estimates(data)
             return None
         if fid == self.req_id:
-            self._request(msg)
+            self._request(data)
             return None
         if fid != self.cmd_id:
             if fid in self.other_ids:
@@ -325,57 +259,46 @@ class EmulatorNode:
             else:
                 self.rx.unknown_id += 1
             return None
-        reason, values = self.proto.command.check(msg.data)
-        if values is None:
-            if reason == "wrong_crc":
-                self.e2e[Protocol.COMMAND].check(0, False)
+        return self._checked(Protocol.COMMAND, self.proto.command, data)
+
+    def _checked(self, name: str, codec: Any, data: bytes) -> Any:
+        """The values of a frame that passes its length, CRC, range and E2E sequence checks,
+        else None (counted by reason)."""
+        values, reason = accept(codec.check(data), self.e2e[name])
+        if reason is not None:
             setattr(self.rx, reason, getattr(self.rx, reason) + 1)
-            return None
-        status = self.e2e[Protocol.COMMAND].check(int(values[1]), True)
-        if status is E2EStatus.REPEATED or status is E2EStatus.WRONGSEQUENCE:
-            self.rx.e2e_sequence += 1
-            return None
         return values
 
-    def _checked(self, name: str, codec: Any, msg: can.Message) -> Any:
-        reason, values = codec.check(msg.data)
-        if values is None:
-            if reason == "wrong_crc":
-                self.e2e[name].check(0, False)
-            setattr(self.rx, reason, getattr(self.rx, reason) + 1)
-            return None
-        counter = values["E2E_Counter"] if isinstance(values, dict) else values[1]
-        status = self.e2e[name].check(int(counter), True)
-        if status is E2EStatus.REPEATED or status is E2EStatus.WRONGSEQUENCE:
-            self.rx.e2e_sequence += 1
-            return None
-        return values
-
-    def _record_estimates(self, msg: can.Message) -> None:
-        values = self._checked(Protocol.ESTIMATES, self.proto.estimates, msg)
+    def _record_estimates(self, data: bytes) -> None:
+        values = self._checked(Protocol.ESTIMATES, self.proto.estimates, data)
         if values is None:
             return
-        mux = int(values.pop("EstimateSet"))
+        try:
+            set_name = self.proto.estimate_set(int(values.pop("EstimateSet"))).name
+        except ValueError:  # a set the DBC's value table does not name
+            self.rx.out_of_range += 1
+            return
         values.pop("E2E_CRC")
         values.pop("E2E_Counter")
-        self.estimates.append((self.sim_time, mux, values))
+        self.estimates.append((self.sim_time, set_name, values))
 
-    def _request(self, msg: can.Message) -> None:
-        values = self._checked(Protocol.REQUEST, self.proto.request, msg)
-        if values is not None and int(values[2]) == RESET_FAULT:
+    def _request(self, data: bytes) -> None:
+        values = self._checked(Protocol.REQUEST, self.proto.request, data)
+        request = self.proto.request.index["Request"]
+        if values is not None and int(values[request]) == self.proto.request_code.RESET_FAULT:
             self.reset_requested = True
 
     # ------------------------------------------------------------------ safe state
-    def _enter_safe(self, t: float, code: FaultCode, reason: str) -> None:
-        if self.state is DriveState.SAFE_STATE:
+    def _enter_safe(self, t: float, code: Any, reason: str) -> None:
+        if self.state is self.S.SAFE_STATE:
             return
-        self.state, self.fault = DriveState.SAFE_STATE, code
+        self.state, self.fault = self.S.SAFE_STATE, code
         self.events.append({"at_s": round(t, 9), "event": "safe_state", "fault": code.name,
                             "reason": reason, "last_command_s": round(self.last_cmd_t, 9)})
         self._send_status(t)  # announce at once, not only at the next status period
 
     def _leave_safe(self, t: float) -> None:
-        self.state, self.fault = DriveState.RUNNING, FaultCode.NONE
+        self.state, self.fault = self.S.RUNNING, self.F.NONE
         self.events.append({"at_s": round(t, 9), "event": "reset"})
         self._send_status(t)
 
@@ -383,27 +306,27 @@ class EmulatorNode:
         i_peak = max(abs(v) for v in self.plant.phase_currents(x))
         speed = abs(self.plant.angle_speed(x)[1])
         if i_peak > self.i_max:
-            self._enter_safe(t, FaultCode.OVERCURRENT,
+            self._enter_safe(t, self.F.OVERCURRENT,
                              f"phase current {i_peak:.1f} A above {self.i_max:.1f} A")
         elif speed > self.w_max:
-            self._enter_safe(t, FaultCode.OVERSPEED,
+            self._enter_safe(t, self.F.OVERSPEED,
                              f"speed {speed / RPM:.0f} rpm above {self.w_max / RPM:.0f} rpm")
 
     # ------------------------------------------------------------------ the run
     def _receive_command(self, seq: int, deadline_ns: int) -> tuple[float, ...] | None:
         """Lockstep: frames until the valid command answering ``seq`` or the deadline."""
-        bus, clock = self.bus, self.clock
+        link, clock, delta, i_seq = self.link, self.clock, self.proto.seq_delta, self.i_answers
         while True:
             remaining = (deadline_ns - clock.now_ns()) * 1e-9
             if remaining <= 0.0:
                 return None
-            msg = bus.recv(timeout=remaining)
-            if msg is None:
+            frame = link.recv(remaining)
+            if frame is None:
                 return None
-            values = self._classify(msg)
+            values = self._classify(frame)
             if values is None:
                 continue
-            d = seq_delta(int(values[2]), seq)
+            d = delta(int(values[i_seq]), seq)
             if d == 0:
                 return values
             if d < 0:
@@ -436,13 +359,13 @@ class EmulatorNode:
         self.counts = {"used": 0, "late": 0, "disabled": 0, "saturated": 0, "misses": 0}
         first, sent_ns = self._handshake(x)
         if first is None:
-            self.state, self.fault = DriveState.SAFE_STATE, FaultCode.COMMAND_TIMEOUT
+            self.state, self.fault = self.S.SAFE_STATE, self.F.COMMAND_TIMEOUT
             self.events.append({"at_s": 0.0, "event": "safe_state", "fault": "COMMAND_TIMEOUT",
                                 "reason": f"no controller answered within "
                                           f"{sc.run.startup_timeout_s} s"})
             return self._result("no_controller", 0)
         self.latency.append(clock.now_ns() - sent_ns)
-        self.state = DriveState.RUNNING
+        self.state = self.S.RUNNING
         if sc.run.mode == "realtime":
             _set_timer_slack(1)
             # the loop makes no reference cycles; the cyclic collector would only stop it for
@@ -458,9 +381,9 @@ class EmulatorNode:
             n_done = self._run_lockstep(x, first, sent_ns)
         reason = "finished"
         if self.events and any(e["event"] == "safe_state" for e in self.events):
-            reason = "safe_state" if self.state is DriveState.SAFE_STATE else "finished"
-        if self.state is DriveState.RUNNING:
-            self.state = DriveState.FINISHED
+            reason = "safe_state" if self.state is self.S.SAFE_STATE else "finished"
+        if self.state is self.S.RUNNING:
+            self.state = self.S.FINISHED
         for _ in range(3):  # tell the controller; repeated in case one is lost
             self._send_status(n_done * self.dt)
         return self._result(reason, n_done)
@@ -469,20 +392,21 @@ class EmulatorNode:
         self.last_cmd_t = self.sim_time
         c = self.counts
         c["used"] += 1
-        if not cmd[6]:
+        if not cmd[self.i_enable]:
             c["disabled"] += 1
             return self.plant.outputs_off()
-        u, sat = self.plant.command(cmd[3], cmd[4], cmd[5])
+        ia, ib, ic = self.i_volts
+        u, sat = self.plant.command(cmd[ia], cmd[ib], cmd[ic])
         c["saturated"] += sat
         return u
 
     def _advance(self, x: tuple[float, ...], u: tuple[float, ...], t: float,
                  step: Any) -> tuple[float, ...]:
         """Record period t..t+dt and integrate it."""
-        if self.state is DriveState.SAFE_STATE:
+        if self.state is self.S.SAFE_STATE:
             u = self.plant.outputs_off()  # PMSM: zero voltage vector; SRM: all phases off
-        if self.plant_faults:
-            x, drift_step = self._plant_faults_step(x, t)
+        if self.plant_faults.active:
+            x, drift_step = self.plant_faults.plant(self.plant, x, t)
             step = drift_step or step
         t_l = self.load(t)
         self.trace.append(self.plant.trace_row(t, x, u, t_l))
@@ -491,6 +415,7 @@ class EmulatorNode:
 
     def _run_lockstep(self, x: tuple[float, ...], first: tuple[float, ...], sent_ns: int) -> int:
         sc, clock, dt = self.sc, self.clock, self.dt
+        modulo = self.proto.seq_modulo
         n = sc.cycles
         timeout_ns = round(sc.run.command_timeout_s * 1e9)
         status_every = max(1, round(sc.run.status_period_s / dt))
@@ -507,11 +432,11 @@ class EmulatorNode:
             if k:
                 if k % status_every == 0:
                     self._send_status(t)
-                self._send_sensors(k % SEQ_MODULO, x, t)
+                self._send_sensors(k % modulo, x, t)
                 if self.wire.active:
                     self._flush_delayed()
                 sent_ns = clock.now_ns()
-                cmd = self._receive_command(k % SEQ_MODULO, sent_ns + timeout_ns)
+                cmd = self._receive_command(k % modulo, sent_ns + timeout_ns)
                 if cmd is not None:
                     lat = clock.now_ns() - sent_ns
                     self.latency.append(lat)
@@ -523,10 +448,10 @@ class EmulatorNode:
                     self.commands_lost += 1
                     consecutive += 1
                     if consecutive >= watchdog:
-                        self._enter_safe(t, FaultCode.COMMAND_TIMEOUT,
+                        self._enter_safe(t, self.F.COMMAND_TIMEOUT,
                                          f"no valid command for {watchdog} periods")
             self._trip(x, t)
-            if self.state is DriveState.SAFE_STATE:  # lockstep: the run ends here
+            if self.state is self.S.SAFE_STATE:  # lockstep: the run ends here
                 n_done = k
                 break
             x = self._advance(x, u, t, step)
@@ -538,7 +463,8 @@ class EmulatorNode:
         return n_done
 
     def _run_realtime(self, x: tuple[float, ...], first: tuple[float, ...]) -> int:
-        sc, clock, dt, bus = self.sc, self.clock, self.dt, self.bus
+        sc, clock, dt, link = self.sc, self.clock, self.dt, self.link
+        modulo, delta, i_seq = self.proto.seq_modulo, self.proto.seq_delta, self.i_answers
         n = sc.cycles
         status_every = max(1, round(sc.run.status_period_s / dt))
         watchdog = sc.run.watchdog_periods
@@ -546,7 +472,7 @@ class EmulatorNode:
         spin_ns = round(sc.run.spin_us * 1e3)
         step = self.plant.stepper()
         bar = _progress(n, self.progress)
-        sent = [0] * SEQ_MODULO  # send time of each sample's PhaseCurrents, by seq
+        sent = [0] * modulo  # send time of each sample's PhaseCurrents, by seq
         u = self._apply(first)
         newest = 0  # newest sample answered by a valid command: the handshake answered 0
         newest_cmd: tuple[float, ...] | None = first
@@ -562,15 +488,15 @@ class EmulatorNode:
                 rem = due - now - spin_ns
                 if rem <= 0:
                     break
-                msg = bus.recv(timeout=rem * 1e-9)
-                if msg is None:
+                frame = link.recv(rem * 1e-9)
+                if frame is None:
                     continue
                 rx_ns = clock.now_ns()
-                cmd = self._classify(msg)
+                cmd = self._classify(frame)
                 if cmd is None:
                     continue
                 self.cmd_monitor.frame(rx_ns * 1e-9)
-                d = seq_delta(int(cmd[2]), (k - 1) % SEQ_MODULO)
+                d = delta(int(cmd[i_seq]), (k - 1) % modulo)
                 if d > 0:
                     self.rx.future_command += 1
                     continue
@@ -578,7 +504,7 @@ class EmulatorNode:
                 if answered < 0:
                     self.rx.stale_command += 1
                     continue
-                self.latency.append(rx_ns - sent[answered % SEQ_MODULO])
+                self.latency.append(rx_ns - sent[answered % modulo])
                 if rx_ns > t0 + (answered + 1) * period_ns:  # after its deadline, tick j+1
                     self.counts["late"] += 1
                 if answered > newest or newest_cmd is None:
@@ -609,12 +535,12 @@ class EmulatorNode:
                 no_new += 1
                 self.commands_lost += 1
                 if no_new >= watchdog:
-                    self._enter_safe(t, FaultCode.COMMAND_TIMEOUT,
+                    self._enter_safe(t, self.F.COMMAND_TIMEOUT,
                                      f"no valid command for {watchdog} periods")
             self._trip(x, t)
             if self.reset_requested:
                 self.reset_requested = False
-                if self.state is DriveState.SAFE_STATE:
+                if self.state is self.S.SAFE_STATE:
                     self._leave_safe(t)
                     no_new = -reset_after  # the controller needs a moment to answer again
                     # never resurrect the command held when the fault came: start from zero
@@ -623,8 +549,8 @@ class EmulatorNode:
                     applied = newest
             if k % status_every == 0:
                 self._send_status(t)
-            self._send_sensors(k % SEQ_MODULO, x, t)
-            sent[k % SEQ_MODULO] = clock.now_ns()
+            self._send_sensors(k % modulo, x, t)
+            sent[k % modulo] = clock.now_ns()
             if bar is not None and k & 255 == 0:
                 bar.update(256)
         if bar is not None:
@@ -637,7 +563,7 @@ class EmulatorNode:
         wall = (self.clock.now_ns() - self.wall0) * 1e-9
         cols = self.plant.trace_names
         arr = np.array(self.trace, dtype=np.float64).reshape(-1, len(cols))
-        injected = dict(self.injected)
+        injected = dict(self.plant_faults.injected)
         for i, v in self.wire.injected.items():
             injected[i] = injected.get(i, 0) + v
         safe_events = [e for e in self.events if e["event"] == "safe_state"]
@@ -646,7 +572,7 @@ class EmulatorNode:
                 "reason": safe_events[0]["reason"] if safe_events else None,
                 "fault": safe_events[0]["fault"] if safe_events else None,
                 "last_command_s": safe_events[0].get("last_command_s") if safe_events else None,
-                "latched_at_end": self.state is DriveState.SAFE_STATE}
+                "latched_at_end": self.state is self.S.SAFE_STATE}
         timing = {}
         if self.sc.run.mode == "realtime":
             timing = {"VoltageCommand": self.cmd_monitor.summary()}
@@ -667,18 +593,23 @@ class EmulatorNode:
         )
 
     def _series(self) -> dict[str, list[float]]:
-        """Estimates as columns: t (simulated, at receipt) and each signal. PMSM: set 0; SRM:
-        sets 1 and 2 merged on the times of set 2 (sent together)."""
-        if self.sc.motor.kind == "srm":
-            last1: dict[str, float] = {}
-            rows = []
-            for t, mux, v in self.estimates:
-                if mux == 1:
-                    last1 = v
-                elif mux == 2 and last1:
-                    rows.append((t, {**last1, **v}))
-        else:
-            rows = [(t, v) for t, mux, v in self.estimates if mux == 0]
+        """Estimates as columns: t (simulated, at receipt) and each signal. A row is complete
+        when the last of the motor's estimate sets arrives (the sets are sent together); it
+        takes the newest of each other set."""
+        sets = list(self.plant.estimate_sets)
+        if not sets:
+            return {}
+        latest: dict[str, dict[str, float]] = {}
+        rows = []
+        for t, name, v in self.estimates:
+            if name not in sets:
+                continue
+            latest[name] = v
+            if name == sets[-1] and len(latest) == len(sets):
+                merged: dict[str, float] = {}
+                for n in sets:
+                    merged.update(latest[n])
+                rows.append((t, merged))
         if not rows:
             return {}
         out: dict[str, list[float]] = {"t": [t for t, _ in rows]}

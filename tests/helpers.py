@@ -8,29 +8,30 @@ from typing import Any
 
 import can
 
-from controller.node import ControllerNode
-from drive_hil.scenario import Scenario, load_scenario
-from emulator.node import EmulatorNode
+from drive_hil import motors
+from drive_hil.config import Scenario
+from drive_hil.scenario import load_scenario
 
 
 def virtual_bus(channel: str) -> can.BusABC:
     return can.Bus(interface="virtual", channel=channel)
 
 
-def run_nodes(scenario: str, overrides: list[str], channel: str,
+def run_nodes(scenario: str | Scenario, overrides: list[str], channel: str,
               intruder: Callable[[str], None] | None = None,
               bus: Callable[[str], can.BusABC] = virtual_bus,
               nodes: dict[str, Any] | None = None) -> tuple[Scenario, Any, Any]:
     """Emulator in this thread, controller in another, ``intruder(channel)`` in a third, each
     on its own ``bus(channel)``; returns (scenario, emulator result, controller result).
     ``nodes`` (if given) receives the controller node under "controller", to look inside."""
-    sc = load_scenario(f"scenarios/{scenario}.toml", overrides)
+    sc = (scenario if isinstance(scenario, Scenario)
+          else load_scenario(f"scenarios/{scenario}.toml", overrides))
     eb = bus(channel)
     cb = bus(channel)
     out: dict[str, Any] = {}
     # both nodes are built (and have set their receive filters) before any frame flies
-    controller = ControllerNode(sc, cb)
-    emulator = EmulatorNode(sc, eb)
+    controller = motors.controller_node(sc, cb)
+    emulator = motors.emulator_node(sc, eb)
     if nodes is not None:
         nodes["controller"] = controller
     try:

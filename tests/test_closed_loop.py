@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from controller.references import RPM
+from drive_hil.config import Scenario
 from drive_hil.report import tracking
-from drive_hil.scenario import Scenario
 
 from .helpers import run_nodes
 

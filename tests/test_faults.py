@@ -11,7 +11,7 @@ import can
 import pytest
 
 from drive_hil.errors import ConfigError
-from drive_hil.report import fault_table
+from drive_hil.faults import fault_table
 from drive_hil.scenario import load_scenario
 
 from .helpers import run_nodes
@@ -48,7 +48,7 @@ def test_wire_fault_matrix_detected_equals_injected(kind: str, params: dict[str,
                                                     target: str) -> None:
     sc, e, c = run_pair([*FAST, *_fault(kind, target, **params)], f"fm-{kind}-{target}")
     assert e.exit_reason == "finished", e.safe_state
-    table = fault_table(sc, e.summary(), c.summary())
+    table = fault_table(sc.faults, e.summary(), c.summary())
     (entry,) = table
     assert entry["injected"] > 0, "the fault must actually fire"
     assert entry["detected"] == entry["injected"], entry
@@ -110,7 +110,7 @@ def test_plant_faults_are_injected_and_change_the_run(kind: str, target: str,
     over = ["run.duration_s=0.15", "criteria.lost_frames=100000",
             *_fault(kind, target, value=value)]
     sc, e, c = run_pair(over, f"pf-{kind}")
-    (entry,) = fault_table(sc, e.summary(), c.summary())
+    (entry,) = fault_table(sc.faults, e.summary(), c.summary())
     assert entry["injected"] > 0 and entry["detected"] is None
     _, clean, _ = run_pair(["run.duration_s=0.15"], f"pf-clean-{kind}")
     differs = any(abs(a - b) > 1e-9 for a, b in zip(e.trace["i_d"], clean.trace["i_d"],

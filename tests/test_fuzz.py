@@ -9,11 +9,11 @@ import can
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controller.node import ControllerNode
+from drive_hil import motors
 from drive_hil.scenario import load_scenario
 from drive_hil.wire.e2e import E2EReceiver, E2EStatus
+from drive_hil.wire.frames import frame_of
 from drive_hil.wire.protocol import Protocol
-from emulator.node import EmulatorNode
 
 P = Protocol(0)
 IDS = sorted({*P.by_id, 0x000, 0x7FF, 0x101, 0x201, 0x555})
@@ -51,9 +51,9 @@ def test_emulator_classifier_never_accepts_garbage(msgs: list[can.Message]) -> N
     sc = load_scenario("scenarios/pmsm_seed.toml")
     bus = can.Bus(interface="virtual", channel="fuzz-e")
     try:
-        node = EmulatorNode(sc, bus)
+        node = motors.emulator_node(sc, bus)
         for m in msgs:
-            values = node._classify(m)
+            values = node._classify(frame_of(m))
             if values is not None:  # only a frame with a valid CRC for the command ID
                 assert m.arbitration_id == P.command.frame_id
                 assert P.command.check(m.data)[0] == "ok"
@@ -84,7 +84,7 @@ def test_controller_survives_garbage_and_never_drives_on_it(msgs: list[can.Messa
     sc = load_scenario("scenarios/pmsm_seed.toml", ["run.peer_timeout_s=0.05"])
     bus = ScriptedBus(msgs)
     try:
-        res = ControllerNode(sc, bus).run()
+        res = motors.controller_node(sc, bus).run()
     finally:
         bus.shutdown()
     assert res.exit_reason in ("finished", "peer_lost")

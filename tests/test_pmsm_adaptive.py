@@ -14,8 +14,10 @@ from controller.laws.pmsm_mras import (
     error_matrix,
     lyapunov_p,
 )
+from controller.stages.pmsm import PmsmStage
+from drive_hil.config import Scenario
 from drive_hil.report import estimates, tracking
-from drive_hil.scenario import Scenario, load_scenario
+from drive_hil.scenario import load_scenario
 
 from .helpers import run_nodes
 
@@ -36,7 +38,9 @@ def _load_error_poles(sc: Scenario) -> np.ndarray:
     s = (P b)_1 y~1 + (P b)_2 y~2, c = n_p/j."""
     c_ = sc.controller
     m = sc.controller_model()
-    est = c_.estimate
+    load_est = PmsmStage(sc).load_est
+    assert load_est is not None
+    est = load_est.gains  # the scenario's gains, or the law's defaults where it gives none
     p = lyapunov_p(error_matrix(c_.k_w1, c_.k_w2, c_.k_id))
     c = m.n_p / m.j
     pb = p @ np.array([-c, 0.0, 0.0])

@@ -23,6 +23,13 @@ def test_seed_scenario_loads_with_the_required_keys(scenario_path: Path) -> None
     assert sc.cycles == round(sc.run.duration_s / 1e-4)
 
 
+def test_an_unstable_srm_speed_loop_is_refused() -> None:
+    # the SRM kind's own check (drive_hil.motors.srm): K_e0 < K_a K_w
+    with pytest.raises(ConfigError, match="makes the SRM speed loop unstable"):
+        load_scenario("scenarios/srm_trapezoid.toml", ["controller.k_e0=2e5"])
+    load_scenario("scenarios/pmsm_seed.toml", ["controller.k_e0=2e5"])  # not an SRM key there
+
+
 @pytest.mark.parametrize(
     ("override", "message"),
     [
@@ -36,7 +43,6 @@ def test_seed_scenario_loads_with_the_required_keys(scenario_path: Path) -> None
         ("run.log_file=\"x.zip\"", "unsupported log format"),
         ("run.duration_s=nan", "NaN"),
         ("controller.adapt_gain=-1", "controller.adapt_gain: must be >= 0"),
-        ("controller.k_e0=2e5", "makes the SRM speed loop unstable"),
     ],
 )
 def test_bad_values_name_the_key(scenario_path: Path, override: str, message: str) -> None:

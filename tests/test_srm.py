@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.laws.srm import SrmModel, shares
+from controller.laws.srm import shares
 from controller.laws.srm_adaptive import (
     LAWS,
     SrmAdaptive,
@@ -21,6 +21,7 @@ from controller.laws.srm_adaptive import (
     regressor,
     true_parameters,
 )
+from drive_hil.models.srm import SrmModel
 from drive_hil.report import estimates as report_estimates
 from drive_hil.report import torque_ripple, tracking
 from emulator.plant import srm
@@ -195,7 +196,7 @@ def matched_runs() -> dict[str, tuple[Any, SrmAdaptive, dict[str, Any]]]:
                              [*ADAPTIVE, f"controller.update_law={law}", "motor.srm.matched=true"],
                              f"srm-matched-{law}", nodes=nodes)
         assert e.exit_reason == "finished" and c.exit_reason == "finished"
-        adaptive = nodes["controller"].srm
+        adaptive = nodes["controller"].stage.law
         assert isinstance(adaptive, SrmAdaptive)
         runs[law] = (sc, adaptive, report_estimates(sc, e.estimates_series, {}))
     return runs
@@ -206,7 +207,7 @@ def matched_runs() -> dict[str, tuple[Any, SrmAdaptive, dict[str, Any]]]:
 def test_estimates_move_toward_the_true_vector_on_the_matched_plant(
         law: str, matched_runs: dict[str, tuple[Any, SrmAdaptive, dict[str, Any]]]) -> None:
     sc, adaptive, _ = matched_runs[law]
-    truth = true_parameters(SrmModel.of(sc.srm_params()))
+    truth = true_parameters(SrmModel.of(sc.plant_params()))
     start = _weighted_distance(adaptive, adaptive.p0, truth)
     end = _weighted_distance(adaptive, adaptive.p, truth)
     # measured (1.1 s trapezoid): least squares ~20x closer, gradient and Lyapunov ~4x,
@@ -231,7 +232,7 @@ def test_least_squares_converges_better_than_gradient(
     def distance(law: str) -> float:
         sc, adaptive, _ = matched_runs[law]
         return _weighted_distance(adaptive, adaptive.p,
-                                  true_parameters(SrmModel.of(sc.srm_params())))
+                                  true_parameters(SrmModel.of(sc.plant_params())))
     assert distance("least_squares") < 0.5 * distance("gradient")
 
 

@@ -1,6 +1,6 @@
 """Input-output linearization of the PMSM (seed 001, eqs. 1-10), outputs omega_e and i_d.
 
-Derived here from the plant model of shared/seeds/NOTES.md, keeping the friction term the
+Derived here from the plant model of seed 001 (eqs. 1-3), keeping the friction term the
 paper's f(x) drops (omega_e electrical, a = 3/2 n_p^2 / j, dL = l_d - l_q):
 
     y1 = omega_e
@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from emulator.plant.pmsm import PmsmParams
+from drive_hil.models.pmsm import PmsmParams
 
 
 @dataclass(frozen=True)

@@ -28,31 +28,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from emulator.plant.srm import PHASE_SHIFT, SrmParams
+from drive_hil.models.srm import PHASE_SHIFT, SrmModel
+from drive_hil.units import TWO_PI
 
-TWO_PI = 2.0 * math.pi
 
-
-@dataclass(frozen=True)
-class SrmModel:
-    """What the controller knows of the machine (seed 000, 3.2)."""
-
-    n_r: int
-    r: float
-    c0: float
-    c1: float
-    j: float
-    b: float
-
-    @classmethod
-    def of(cls, p: SrmParams) -> SrmModel:
-        return cls(p.n_r, p.r, p.psi_s * p.a0, p.a1 / p.a0, p.j, p.b)
-
-    def inductance(self, th_j: float) -> float:
-        return self.c0 * (1.0 - self.c1 * math.cos(th_j))
-
-    def dl(self, th_j: float) -> float:
-        return self.n_r * self.c0 * self.c1 * math.sin(th_j)
+def phase_current(share: float, t_d: float, dl: float) -> float:
+    """Eq. 7: the current that makes ``share`` of the torque T_d in a phase with |dL/dtheta| =
+    ``dl``, I = sqrt(2 share |T_d| / dl)."""
+    return math.sqrt(2.0 * share * abs(t_d) / dl)
 
 
 def _wrap(a: float) -> float:
@@ -135,7 +118,7 @@ class SrmControl:
             dl = abs(m.dl(th))
             if dl < 1e-6:
                 continue
-            i = math.sqrt(2.0 * s[k] * abs(t_d) / dl)
+            i = phase_current(s[k], t_d, dl)
             i_d[k] = min(i, self.g.i_max)
             if i < self.g.i_max and s[k] > 1e-9:
                 # d/dtheta of sqrt(2 s T / dL): the share's ramp (the dL part is slower)

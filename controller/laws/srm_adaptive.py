@@ -1,7 +1,7 @@
 """Adaptive feedback linearization of the SRM (seed 000, sections 3.5-3.6): the regressor,
 the five parameter update laws, and the control law of eqs. 35-37.
 
-Parameterized controller model (section 3.2, shared/seeds/NOTES.md), per phase j with
+Parameterized controller model (seed 000, section 3.2), per phase j with
 c = cos theta_j, s = sin theta_j:
 
     dI_j/dt = P_f' f_j + P_g' g_j u_j,   domega/dt = alpha = P_w' f_w
@@ -61,8 +61,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.laws.srm import SrmModel, shares
-from emulator.plant.srm import PHASE_SHIFT
+from controller.laws.srm import phase_current, shares
+from drive_hil.models.srm import PHASE_SHIFT, SrmModel
 
 LAWS = ("lyapunov", "gradient", "normalized_gradient", "least_squares", "ls_forgetting")
 N_PARAMS = 14
@@ -340,8 +340,8 @@ class SrmAdaptive:
                 continue
             th = m.n_r * theta - k * PHASE_SHIFT
             dl = abs(m.dl(th))
-            i_ref = min(math.sqrt(2.0 * s[k] * abs(t_d) / dl), g.i_max) if s[k] > 0 and dl > 1e-6 \
-                else 0.0
+            i_ref = (min(phase_current(s[k], t_d, dl), g.i_max) if s[k] > 0 and dl > 1e-6
+                     else 0.0)
             di_ref = i_ref * 0.5 * ds[k] / s[k] if s[k] > 1e-9 else 0.0
             v = di_ref * omega - g.k_i * (cur[k] - i_ref)  # eqs. 38-39 (eq. 9 when no ramp)
             u[k] = (v - drift[k]) / max(gain[k], 1e-9)  # eqs. 36-37
@@ -355,7 +355,7 @@ class SrmAdaptive:
             # 18); bring it up with the current law toward its share of T_d
             th = m.n_r * theta - sel * PHASE_SHIFT
             dl = abs(m.dl(th))
-            i_ref = min(math.sqrt(2.0 * s[sel] * abs(t_d) / dl), g.i_max) if dl > 1e-6 else 0.0
+            i_ref = min(phase_current(s[sel], t_d, dl), g.i_max) if dl > 1e-6 else 0.0
             v = -g.k_i * (ij - i_ref)
             u[sel] = (v - drift[sel]) / max(gain[sel], 1e-9)
         else:

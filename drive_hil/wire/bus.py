@@ -14,7 +14,6 @@ from __future__ import annotations
 import ipaddress
 import socket
 import sys
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from typing import Any
 import can
 
 from drive_hil.errors import BusSpecError, LeakRefused
+from drive_hil.wire.frames import receive_filters
 
 __all__ = [
     "DEFAULT_MULTICAST_GROUP",
@@ -29,6 +29,7 @@ __all__ = [
     "check_multicast_confined",
     "open_bus",
     "parse_spec",
+    "receive_filters",
     "resolve_auto",
 ]
 
@@ -206,17 +207,3 @@ def open_bus(spec: str | BusSpec, *, lan: bool = False, **extra: Any) -> can.Bus
         return can.Bus(interface=bs.interface, channel=bs.channel, **kwargs)
     except (can.CanError, OSError, ImportError, TypeError, ValueError) as exc:
         raise BusSpecError(f"cannot open bus {bs}: {exc}") from exc
-
-
-def receive_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilter]:
-    """python-can filters passing exactly these standard IDs."""
-    return [{"can_id": fid, "can_mask": 0x7FF, "extended": False}
-            for fid in sorted(set(frame_ids))]
-
-
-def set_receive_filters(bus: can.BusABC, frame_ids: Iterable[int]) -> None:
-    """Receive only these standard IDs (``run.receive_filters``): kernel CAN_RAW_FILTER on
-    socketcan, python-can's own filtering after reception elsewhere. Frames queued before
-    the call are still delivered: open the bus with ``can_filters=receive_filters(...)`` to
-    have them from the first frame (the node processes do)."""
-    bus.set_filters(receive_filters(frame_ids))

@@ -9,10 +9,11 @@ E2E status names of the AUTOSAR E2E library (E2E_P01STATUS_*).
 from __future__ import annotations
 
 import enum
+from typing import Any
 
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-__all__ = ["COUNTER_MODULO", "E2EReceiver", "E2EStatus", "crc_ok", "protect"]
+__all__ = ["COUNTER_MODULO", "E2EReceiver", "E2EStatus", "accept", "crc_ok", "protect"]
 
 #: Profile 1 counters run 0..14; 15 is not a valid value.
 COUNTER_MODULO = 15
@@ -99,3 +100,21 @@ class E2EReceiver:
 
     def summary(self) -> dict[str, int]:
         return {s.name: n for s, n in self.counts.items()}
+
+
+def accept(checked: tuple[str, Any], receiver: E2EReceiver) -> tuple[Any, str | None]:
+    """A receiver's verdict on one frame: ``(values, None)`` when it passed its codec's checks
+    (``checked`` is ``codec.check(data)``) and its E2E sequence is new (OK or OKSOMELOST),
+    else ``(None, reason)``: ``wrong_length``, ``wrong_crc``, ``out_of_range`` or
+    ``e2e_sequence`` (REPEATED or WRONGSEQUENCE). The E2E state machine sees every frame
+    whose counter it can read, and a wrong CRC."""
+    reason, values = checked
+    if values is None:
+        if reason == "wrong_crc":
+            receiver.check(0, False)
+        return None, reason
+    counter = values["E2E_Counter"] if isinstance(values, dict) else values[1]
+    status = receiver.check(int(counter), True)
+    if status is E2EStatus.REPEATED or status is E2EStatus.WRONGSEQUENCE:
+        return None, "e2e_sequence"
+    return values, None

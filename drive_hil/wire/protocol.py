@@ -11,13 +11,14 @@ CAN IDs carry the node id (axis 0..7) in their three lowest bits: the DBC lists 
 
 from __future__ import annotations
 
+import enum
 import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import cantools
 from cantools.database.can import Message
@@ -28,7 +29,6 @@ from drive_hil.wire.e2e import crc_ok, protect
 __all__ = [
     "AXIS_BITS",
     "MAX_AXES",
-    "SEQ_MODULO",
     "Codec",
     "Protocol",
     "default_dbc_path",
@@ -38,9 +38,6 @@ __all__ = [
 AXIS_BITS = 3
 MAX_AXES = 1 << AXIS_BITS
 AXIS_MASK = MAX_AXES - 1
-#: SampleSeq / AnswersSeq are 12-bit: a watchdog window must stay below half of this.
-SEQ_MODULO = 4096
-
 E2E_SIGNALS = ("E2E_CRC", "E2E_Counter")
 
 
@@ -249,10 +246,6 @@ class MuxCodec:
             self.limits[s.name] = (float(lo), float(hi))
         self.signal_names = tuple(s.name for s in message.signals)
 
-    def signals_of(self, mux: int) -> tuple[str, ...]:
-        return tuple(s.name for s in self.message.signals
-                     if s.multiplexer_ids and mux in s.multiplexer_ids)
-
     def pack(self, counter: int, mux: int, values: dict[str, float]) -> bytearray:
         for name, v in values.items():
             lo, hi = self.limits[name]
@@ -293,6 +286,16 @@ class Protocol:
     ESTIMATES = "ControllerEstimates"
     REQUEST = "DriveRequest"
 
+    #: value tables the nodes act on: (message, signal) -> names that must be in it
+    REQUIRED_VALUES: ClassVar[dict[tuple[str, str], tuple[str, ...]]] = {
+        ("EmulatorStatus", "DriveState"): ("INIT", "RUNNING", "SAFE_STATE", "FINISHED"),
+        ("EmulatorStatus", "FaultCode"): ("NONE", "COMMAND_TIMEOUT", "OVERCURRENT",
+                                          "OVERSPEED", "PEER_LOST"),
+        ("DriveRequest", "Request"): ("NONE", "RESET_FAULT"),
+        ("VoltageCommand", "OutputEnable"): ("OFF", "ON"),
+        ("ControllerEstimates", "EstimateSet"): (),
+    }
+
     def __init__(self, axis: int = 0, dbc: str | Path | None = None) -> None:
         if not 0 <= axis < MAX_AXES:
             raise ConfigError(f"axis must be within 0..{MAX_AXES - 1}, got {axis}")
@@ -319,6 +322,32 @@ class Protocol:
         self.status = self.codecs[self.STATUS]
         self.estimates = self.mux_codecs[self.ESTIMATES]
         self.request = self.codecs[self.REQUEST]
+        # enums from the DBC's value tables
+        enums = {key: value_enum(self.db.get_message_by_name(key[0]), key[1], needed)
+                 for key, needed in self.REQUIRED_VALUES.items()}
+        self.drive_state: Any = enums["EmulatorStatus", "DriveState"]
+        self.fault_code: Any = enums["EmulatorStatus", "FaultCode"]
+        self.request_code: Any = enums["DriveRequest", "Request"]
+        self.output_enable: Any = enums["VoltageCommand", "OutputEnable"]
+        self.estimate_set: Any = enums["ControllerEstimates", "EstimateSet"]
+        # sequence moduli and the encoder's resolution, from the signals' lengths and scales
+        self.seq_modulo = 1 << self._signal(self.ENCODER, "SampleSeq").length
+        if 1 << self._signal(self.COMMAND, "AnswersSeq").length != self.seq_modulo:
+            raise ConfigError("DBC: AnswersSeq and SampleSeq must have the same length")
+        self.seq_low_mask = (1 << self._signal(self.CURRENTS, "SampleSeqLow").length) - 1
+        angle = self._signal(self.ENCODER, "RotorAngle")
+        self.encoder_counts = 1 << angle.length
+        self.angle_resolution = float(angle.scale)
+
+    def _signal(self, message: str, signal: str) -> Any:
+        try:
+            return self.db.get_message_by_name(message).get_signal_by_name(signal)
+        except KeyError:
+            raise ConfigError(f"DBC message {message} lacks the signal {signal}") from None
+
+    def seq_delta(self, newer: int, older: int) -> int:
+        """Signed distance between two sequence numbers, in -modulo/2 .. modulo/2 - 1."""
+        return seq_delta(newer, older, self.seq_modulo)
 
     def emulator_rx_ids(self) -> tuple[int, ...]:
         """What an emulator of this axis receives (``run.receive_filters``)."""
@@ -331,12 +360,20 @@ class Protocol:
     def all_axes_ids(self) -> set[int]:
         return {m.frame_id | a for m in self.db.messages for a in range(MAX_AXES)}
 
-    def is_other_axis(self, frame_id: int) -> bool:
-        return frame_id in self.all_axes_ids() and frame_id not in self.by_id
 
 
-def seq_delta(newer: int, older: int) -> int:
-    """Signed distance between two 12-bit sequence numbers, in -2048..2047."""
-    d = (newer - older) % SEQ_MODULO
-    return d - SEQ_MODULO if d >= SEQ_MODULO // 2 else d
+def value_enum(message: Message, signal: str, needed: tuple[str, ...] = ()) -> Any:
+    """An IntEnum of a signal's DBC value table (``VAL_``); ``needed`` names must be in it."""
+    sig = message.get_signal_by_name(signal)
+    choices = {str(name): int(value) for value, name in (sig.choices or {}).items()}
+    missing = [n for n in needed if n not in choices]
+    if missing:
+        raise ConfigError(f"DBC {message.name}.{signal} lacks the values {', '.join(missing)}")
+    return enum.IntEnum(signal, choices)
+
+
+def seq_delta(newer: int, older: int, modulo: int = 4096) -> int:
+    """Signed distance between two sequence numbers modulo ``modulo``."""
+    d = (newer - older) % modulo
+    return d - modulo if d >= modulo // 2 else d
 

@@ -1,7 +1,7 @@
 """Three-phase 6/4 switched reluctance motor, magnetic saturation neglected.
 
-Source: seed 000 (NSC 88-2212-E-009-032), eqs. 1-3, as restated in shared/seeds/NOTES.md (the
-paper's sign on u_j in eq. 3 is a typo):
+Source: seed 000 (NSC 88-2212-E-009-032), eqs. 1-3 (the sign of u_j in the printed eq. 3 is an
+OCR error; the form below is the physical one, checked by the energy balance in tests):
 
     theta_j   = n_r theta - (j - 1) 2 pi / 3                      (phase angle, j = 1, 2, 3)
     L_j       = psi_s (a0 - a1 cos theta_j - a2 cos 2 theta_j - a3 cos 3 theta_j)
@@ -19,61 +19,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+
+from drive_hil.models.srm import PHASE_SHIFT, SrmParams, phase_angle
 
 # named state indices
 I_1, I_2, I_3, OMEGA, THETA = 0, 1, 2, 3, 4
 STATE_NAMES = ("i_1", "i_2", "i_3", "omega_m", "theta_m")
-PHASE_SHIFT = 2.0 * math.pi / 3.0
 
 State = tuple[float, float, float, float, float]
-
-
-@dataclass(frozen=True)
-class SrmParams:
-    """SRM parameters, SI units. The seed gives no numbers; this is a 6/4 machine of about
-    4 kW sized to carry the seed's 40 N m peak load with margin:
-
-    - inductance from 10 mH (unaligned) to 60 mH (aligned): psi_s a0 = 35 mH, psi_s a1 = 25 mH
-      give the fundamental; a2, a3 flatten the profile near the poles as a real 6/4 does;
-    - peak dL/dtheta = n_r psi_s (a1 + ...) about 0.1 H/rad, so 40 N m needs about 28 A in one
-      phase at the best angle and 45 A across a commutation: i_max 60 A is the margin;
-    - r 0.3 ohm, v_dc 200 V (back EMF dL/dtheta omega I is 140 V at 28 A and 50 rad/s);
-    - j 0.05 kg m^2 (rotor and load), b 0.01 N m s/rad.
-
-    ``psi_s`` scales the Fourier coefficients (H), ``a0..a3`` are dimensionless, as in the seed.
-    """
-
-    n_r: int = 4
-    r: float = 0.3
-    psi_s: float = 0.035
-    a0: float = 1.0
-    a1: float = 0.714
-    a2: float = 0.08
-    a3: float = 0.03
-    j: float = 0.05
-    b: float = 0.01
-
-    def __post_init__(self) -> None:
-        for name in ("r", "psi_s", "a0", "j"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"SRM parameter {name} must be a positive number, got {v!r}")
-        if not (isinstance(self.n_r, int) and self.n_r >= 1):
-            raise ValueError(f"SRM parameter n_r must be a positive integer, got {self.n_r!r}")
-        if self.a0 <= abs(self.a1) + abs(self.a2) + abs(self.a3):
-            raise ValueError("SRM inductance must stay positive: a0 > |a1| + |a2| + |a3|")
-        if not (math.isfinite(self.b) and self.b >= 0):
-            raise ValueError(f"SRM parameter b must be >= 0, got {self.b!r}")
-
-    @property
-    def matched(self) -> SrmParams:
-        """The same machine with a2 = a3 = 0: exactly the controller's model (seed 000, 3.2)."""
-        return SrmParams(self.n_r, self.r, self.psi_s, self.a0, self.a1, 0.0, 0.0, self.j, self.b)
-
-
-def phase_angle(theta: float, j: int, n_r: int) -> float:
-    return n_r * theta - j * PHASE_SHIFT  # j = 0, 1, 2 for phases 1, 2, 3
 
 
 def inductance(th_j: float, p: SrmParams) -> float:
@@ -133,20 +86,6 @@ def magnetic_coenergy_terms(x: State, p: SrmParams) -> float:
     """Stored magnetic energy 1/2 sum L_j I_j^2 [J] (linear magnetics: energy = coenergy)."""
     return sum(0.5 * inductance(phase_angle(x[THETA], k, p.n_r), p) * x[k] ** 2
                for k in range(3))
-
-
-def benchmark_step_us(periods: int) -> float:
-    """CPU time per 0.1 ms control period with 2 substeps (bench/, section 1)."""
-    import time
-
-    p = SrmParams()
-    x: State = (10.0, 2.0, 0.0, 20.0, 0.3)
-    u = (50.0, -20.0, 0.0, 5.0)
-    stepper = make_stepper(p, 1e-4, 2)
-    t0 = time.process_time()
-    for _ in range(periods):
-        x = stepper(x, u)
-    return (time.process_time() - t0) / periods * 1e6
 
 
 def make_stepper(p: SrmParams, dt: float, substeps: int) -> Callable[

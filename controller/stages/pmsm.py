@@ -1,0 +1,97 @@
+"""The PMSM control stage (seed 001): Park transforms, input-output linearization and the
+MRAS load-torque and flux/resistance estimators, each switched on by the scenario."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from controller.laws.pmsm_iol import IolGains, PmsmIolLaw
+from controller.laws.pmsm_mras import (
+    FluxResistanceEstimator,
+    MrasGains,
+    MrasLoadEstimator,
+    ObserverGains,
+    error_matrix,
+)
+from controller.references import SpeedReference
+from drive_hil.config import Scenario
+from drive_hil.models.pmsm import ESTIMATE_SETS
+from drive_hil.wire.transforms import abc_to_dq, dq_to_abc
+
+
+def _gains(cls: type, values: dict[str, float | None]) -> object:
+    """A gains dataclass with the scenario's values where given, its own defaults elsewhere."""
+    return cls(**{k: v for k, v in values.items() if v is not None})
+
+
+class PmsmStage:
+    estimate_sets = ESTIMATE_SETS
+
+    def __init__(self, sc: Scenario) -> None:
+        c, est = sc.controller, sc.controller.estimate
+        self.model = sc.controller_model()
+        self.dt = dt = sc.run.control_period_s
+        self.law = PmsmIolLaw(
+            self.model,
+            IolGains(k_w1=c.k_w1, k_w2=c.k_w2, k_w0=c.k_w0, k_id=c.k_id, k_id0=c.k_id0),
+            v_max=sc.plant.v_dc / math.sqrt(3.0),
+            dt=dt,
+        )
+        self.reference = SpeedReference(sc.reference)
+        self.i_d_ref = sc.reference.i_d_a
+        advance = c.angle_advance_periods
+        if advance is None:  # a command acts at once in lockstep, a period later in real time
+            advance = 1.5 if sc.run.mode == "realtime" else 0.5
+        self.advance = advance * dt
+        self.r0 = est.r_s0 if est.r_s0 is not None else self.model.r_s
+        self.psi0 = est.psi_m0 if est.psi_m0 is not None else self.model.psi_m
+        mras = _gains(MrasGains, {"k_tp": est.k_tp, "k_ti": est.k_ti})
+        observer = _gains(ObserverGains, {f.name: getattr(est, f.name)
+                                          for f in dataclasses.fields(ObserverGains)})
+        self.load_est = (
+            MrasLoadEstimator(error_matrix(c.k_w1, c.k_w2, c.k_id), self.model.n_p,
+                              self.model.j, mras, est.t_load0)  # type: ignore[arg-type]
+            if est.load else None
+        )
+        self.flux_res = (
+            FluxResistanceEstimator(self.model.l_d, self.model.l_q, observer,  # type: ignore[arg-type]
+                                    self.r0, self.psi0, est.flux, est.resistance)
+            if est.flux or est.resistance else None
+        )
+        self.publishes = self.load_est is not None or self.flux_res is not None
+        self.reset()
+
+    def reset(self) -> None:
+        self.law.reset()
+        self.law.set_estimates(self.r0, self.psi0)
+        for e in (self.load_est, self.flux_res):
+            if e is not None:
+                e.reset()
+        self.t_load_hat = self.load_est.value if self.load_est else 0.0
+        self.dt_load_hat = 0.0
+        self.r_hat, self.psi_hat = self.r0, self.psi0
+
+    def step(self, k: int, theta_m: float, omega_m: float,
+             currents: tuple[float, float, float]) -> tuple[float, float, float]:
+        n_p, dt, law = self.model.n_p, self.dt, self.law
+        theta_e = n_p * theta_m
+        omega_e = n_p * omega_m
+        i_d, i_q = abc_to_dq(currents[0], currents[1], currents[2], theta_e)
+        w, dw, ddw = self.reference(k * dt)
+        v_d, v_q = law.update(omega_e, i_d, i_q, (n_p * w, n_p * dw, n_p * ddw), self.i_d_ref,
+                              self.t_load_hat, self.dt_load_hat)
+        if self.load_est is not None:
+            self.t_load_hat = self.load_est.update(*law.model_error, dt)
+            self.dt_load_hat = self.load_est.rate
+        if self.flux_res is not None:
+            self.r_hat, self.psi_hat = self.flux_res.update(i_q, i_d, v_q, v_d, omega_e, dt)
+            law.set_estimates(self.r_hat, self.psi_hat)
+        return dq_to_abc(v_d, v_q, theta_e + omega_e * self.advance)
+
+    def estimates(self) -> dict[str, float]:
+        return {"R_s_hat": self.r_hat, "Psi_m_hat": self.psi_hat, "T_L_hat": self.t_load_hat}
+
+    def estimator_resets(self) -> int:
+        return ((self.load_est.diverged if self.load_est else 0)
+                + (self.flux_res.diverged if self.flux_res else 0))

@@ -1,0 +1,45 @@
+"""The PMSM both peers may know: its parameters (seed 001, Kim, Baik, Joo, Youn, KAIST) and
+the estimates its adaptive controller publishes.
+
+The plant (``emulator.plant.pmsm``) integrates these parameters; a model-based controller
+(``controller.laws.pmsm_iol``) takes the same dataclass as its model of the machine. Neither
+peer imports the other: both import this.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: EstimateSet value (DBC value table) -> the ControllerEstimates signals it carries
+ESTIMATE_SETS: dict[str, tuple[str, ...]] = {"PMSM": ("R_s_hat", "Psi_m_hat", "T_L_hat")}
+
+
+@dataclass(frozen=True)
+class PmsmParams:
+    """PMSM parameters, SI units.
+
+    r_s, l_d, l_q, psi_m: seed 001 section IV (R_s = 1.07 ohm, L_q = 4.6 mH, L_d = 2.3 mH,
+    lambda_m = 0.2 Wb). The seed gives no pole pairs, inertia or friction; chosen for a
+    typical 1 kW, 8-pole servo of that flux linkage: n_p = 4, j = 1.0e-3 kg m^2 (rotor plus a
+    light coupled load), b = 1.0e-4 N m s/rad. Torque constant 3/2 n_p psi_m = 1.2 N m/A,
+    so the seed's 1 N m load needs 0.83 A of q current.
+    """
+
+    r_s: float = 1.07  # stator resistance [ohm]
+    l_d: float = 2.3e-3  # d-axis inductance [H]
+    l_q: float = 4.6e-3  # q-axis inductance [H]
+    psi_m: float = 0.2  # permanent-magnet flux linkage lambda_m [Wb]
+    n_p: int = 4  # pole pairs P
+    j: float = 1.0e-3  # rotor inertia [kg m^2]
+    b: float = 1.0e-4  # viscous friction [N m s/rad]
+
+    def __post_init__(self) -> None:
+        for name in ("r_s", "l_d", "l_q", "psi_m", "j"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"PMSM parameter {name} must be a positive number, got {v!r}")
+        if not (isinstance(self.n_p, int) and self.n_p >= 1):
+            raise ValueError(f"PMSM parameter n_p must be a positive integer, got {self.n_p!r}")
+        if not (math.isfinite(self.b) and self.b >= 0):
+            raise ValueError(f"PMSM parameter b must be >= 0, got {self.b!r}")

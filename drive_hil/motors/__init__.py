@@ -1,0 +1,81 @@
+"""The motor registry: every motor kind drive-hil knows, found by name.
+
+The built-in kinds are the modules of this package (``pmsm``, ``srm``); another package adds one
+through the entry-point group ``drive_hil.motors`` (a module that calls :func:`register`), or a
+program calls :func:`register` itself. :func:`emulator_node` and :func:`controller_node` build
+the two nodes of a scenario with its kind's plant adapter and control stage.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from importlib.metadata import entry_points
+from typing import TYPE_CHECKING, Any
+
+import can
+
+from drive_hil.config import Scenario
+from drive_hil.errors import ConfigError
+from drive_hil.motors.base import MotorKind, table_of
+
+if TYPE_CHECKING:
+    from controller.node import ControllerNode
+    from emulator.node import EmulatorNode
+
+__all__ = ["MotorKind", "controller_node", "emulator_node", "get", "names", "register",
+           "table_of", "unregister"]
+
+_KINDS: dict[str, MotorKind] = {}
+_discovered = False
+
+
+def register(kind: MotorKind) -> MotorKind:
+    """Add a motor kind (a name already taken is an error)."""
+    if kind.name in _KINDS and _KINDS[kind.name] is not kind:
+        raise ConfigError(f"motor kind {kind.name!r} is registered already")
+    _KINDS[kind.name] = kind
+    return kind
+
+
+def unregister(name: str) -> None:
+    _KINDS.pop(name, None)
+
+
+def _discover() -> None:
+    global _discovered
+    if _discovered:
+        return
+    _discovered = True
+    for mod in pkgutil.iter_modules(__path__):
+        if mod.name != "base":
+            importlib.import_module(f"{__name__}.{mod.name}")
+    for ep in entry_points(group="drive_hil.motors"):
+        ep.load()
+
+
+def names() -> tuple[str, ...]:
+    _discover()
+    return tuple(_KINDS)
+
+
+def get(name: str) -> MotorKind:
+    _discover()
+    try:
+        return _KINDS[name]
+    except KeyError:
+        raise ConfigError(f"unknown motor kind {name!r}; known: {', '.join(_KINDS)}") from None
+
+
+def emulator_node(sc: Scenario, bus: can.BusABC, **kwargs: Any) -> EmulatorNode:
+    """The emulator node of ``sc`` on ``bus``, with its motor kind's plant adapter."""
+    from emulator.node import EmulatorNode
+
+    return EmulatorNode(sc, bus, plant=get(sc.motor.kind).plant(sc), **kwargs)
+
+
+def controller_node(sc: Scenario, bus: can.BusABC, **kwargs: Any) -> ControllerNode:
+    """drive-hil's controller node of ``sc`` on ``bus``, with its motor kind's control stage."""
+    from controller.node import ControllerNode
+
+    return ControllerNode(sc, bus, stage=get(sc.motor.kind).stage(sc), **kwargs)

@@ -1,0 +1,79 @@
+"""What a motor kind is: one registry entry naming everything that varies with the motor.
+
+A kind brings its scenario table (validated from a dataclass), its parameters, the emulator's
+plant adapter, the controller's control stage and its report series. Nothing else in drive-hil
+switches on the motor kind: the nodes receive an adapter or a stage, the report and the plots
+ask the kind. docs/architecture.md shows a new kind added in four files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drive_hil.config import Scenario
+from drive_hil.errors import ConfigError
+
+Series = dict[str, list[float]]
+Trace = dict[str, np.ndarray]
+
+
+def _no_estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
+    return {}
+
+
+def _no_check(sc: Scenario) -> None:
+    return None
+
+
+@dataclass(frozen=True)
+class MotorKind:
+    """One motor kind. ``plant(sc)`` builds the emulator's plant adapter
+    (:class:`emulator.adapters.PlantAdapter`), ``stage(sc)`` the controller's control stage
+    (:class:`controller.stages.ControlStage`)."""
+
+    name: str
+    description: str
+    #: the ``[motor.<name>]`` (and ``[controller.model]``) table: a dataclass whose fields
+    #: carry their defaults and limits
+    table: type
+    plant: Callable[[Scenario], Any]
+    stage: Callable[[Scenario], Any]
+    #: table -> the frozen parameter dataclass both peers may know (default: the table is it)
+    to_params: Callable[[Any], Any] = field(default=lambda t: t)
+    #: report.json "estimates": per published estimate, truth, initial, final, error
+    estimates: Callable[[Scenario, Series, Trace], dict[str, Any]] = _no_estimates
+    #: the plant trace's phase currents and applied voltages, for plots
+    current_series: tuple[str, ...] = ()
+    voltage_series: tuple[str, ...] = ()
+    #: the lower panel of speed.png: a trace series and its reference (or None: torque)
+    speed_companion: tuple[str, str] | None = None
+    #: the torque-ripple criterion applies (seed 000's measure)
+    ripple: bool = False
+    #: estimates.png: (sc, series, trace, out, plt) -> path, or None
+    estimates_plot: Callable[..., Any] | None = None
+    #: checks across tables that only this kind needs (ConfigError)
+    check: Callable[[Scenario], None] = _no_check
+
+    def params_from(self, table: Any, path: str) -> Any:
+        try:
+            return self.to_params(table)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{path}: {exc}") from exc
+
+
+def table_of(params: type, name: str, **extra: tuple[type, Any, str]) -> type:
+    """A scenario table for a parameter dataclass: the same fields (types, defaults, limits)
+    plus ``extra`` fields ``name=(type, default, comment)`` that select a variant."""
+    hints = typing.get_type_hints(params)
+    fields: list[Any] = [(f.name, hints[f.name], dataclasses.field(default=f.default,
+                                                                   metadata=f.metadata))
+                         for f in dataclasses.fields(params)]
+    fields += [(k, t, dataclasses.field(default=d, metadata={"doc": doc}))
+               for k, (t, d, doc) in extra.items()]
+    return dataclasses.make_dataclass(name, fields, frozen=True)

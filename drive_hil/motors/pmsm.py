@@ -1,0 +1,105 @@
+"""The PMSM of seed 001: its registry entry (table, plant, stage, report series, plots)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.stages.pmsm import PmsmStage
+from drive_hil.config import Scenario
+from drive_hil.models.pmsm import PmsmParams
+from drive_hil.motors import register
+from drive_hil.motors.base import MotorKind, Series, Trace
+from emulator.adapters.pmsm import PmsmAdapter
+
+#: report name -> ControllerEstimates signal
+ESTIMATE_NAMES = {"R_s": "R_s_hat", "lambda_m": "Psi_m_hat", "T_L": "T_L_hat"}
+SETTLE_BAND = 0.02
+
+
+def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
+    """For each enabled estimate: true, initial, final, rel_error, settle_time_s.
+
+    The estimates are those the controller published on the bus (ControllerEstimates) as
+    the emulator received them; the truth is the emulator's. settle_time_s is the first time
+    from which the estimate stays within 2 % of the truth (for T_L, of the final load).
+    """
+    est = sc.controller.estimate
+    p = sc.plant_params()
+    model = sc.controller_model()
+    enabled = {"R_s": est.resistance, "lambda_m": est.flux, "T_L": est.load}
+    initial = {"R_s": est.r_s0 if est.r_s0 is not None else model.r_s,
+               "lambda_m": est.psi_m0 if est.psi_m0 is not None else model.psi_m,
+               "T_L": est.t_load0}
+    out: dict[str, Any] = {}
+    if not series or not any(enabled.values()):
+        return out
+    t_est = np.asarray(series["t"])
+    t_end = float(trace["t"][-1]) if trace["t"].size else 0.0
+    for name, signal in ESTIMATE_NAMES.items():
+        if not enabled[name]:
+            continue
+        values = np.asarray(series[signal])
+        if name == "T_L":
+            truth_t = np.interp(t_est, trace["t"], trace["t_load"])
+            true = float(trace["t_load"][-1])
+        else:
+            true = p.r_s if name == "R_s" else p.psi_m
+            truth_t = np.full_like(values, true)
+        final = float(values[-1])
+        scale = abs(true) if true else 1.0
+        outside = np.nonzero(np.abs(values - truth_t) > SETTLE_BAND * scale)[0]
+        if outside.size == 0:
+            settle: float | None = float(t_est[0])
+        elif outside[-1] + 1 < values.size:
+            settle = float(t_est[outside[-1] + 1])
+        else:
+            settle = None
+        out[name] = {
+            "true": true,
+            "initial": initial[name],
+            "final": final,
+            "rel_error": abs(final - true) / scale,
+            "settle_time_s": settle,
+            "samples": int(values.size),
+            "t_end_s": t_end,
+        }
+    return out
+
+
+def estimates_plot(sc: Scenario, series: Series, trace: Trace, out: Path, plt: Any) -> Any:
+    """Seed 001 fig. 4: estimates of load torque, flux linkage and resistance against truth."""
+    p = sc.plant_params()
+    te = np.asarray(series["t"])
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(8, 7))
+    rows = [("T_L_hat", "load torque [N m]", None), ("Psi_m_hat", "flux linkage [Wb]", p.psi_m),
+            ("R_s_hat", "resistance [ohm]", p.r_s)]
+    for ax, (sig, label, true) in zip(axes, rows, strict=True):
+        ax.plot(te, series[sig], label="estimate (from the bus)")
+        if true is None:
+            ax.plot(trace["t"], trace["t_load"], "--", label="true")
+        else:
+            ax.axhline(true, ls="--", color="C1", label="true")
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right")
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"{sc.name}: estimates against the plant's truth")
+    return fig
+
+
+KIND = register(MotorKind(
+    name="pmsm",
+    description="permanent-magnet synchronous motor, seed 001 (input-output linearization, "
+                "MRAS load torque, flux and resistance estimation)",
+    table=PmsmParams,
+    plant=PmsmAdapter,
+    stage=PmsmStage,
+    estimates=estimates,
+    current_series=("i_d", "i_q"),
+    voltage_series=("u_d", "u_q"),
+    speed_companion=("i_d", "i_d_a"),
+    estimates_plot=estimates_plot,
+))

@@ -1,0 +1,97 @@
+"""The 6/4 SRM of seed 000: its registry entry (table, plant, stage, report series, plots)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.stages.srm import SrmStage
+from drive_hil.config import Scenario
+from drive_hil.errors import ConfigError
+from drive_hil.models.srm import SrmModel, SrmParams
+from drive_hil.motors import register
+from drive_hil.motors.base import MotorKind, Series, Trace, table_of
+from emulator.adapters.srm import SrmAdapter
+
+#: report name -> ControllerEstimates signal
+ESTIMATE_NAMES = {"r": "R_hat", "c0": "C0_hat", "c1": "C1_hat", "J": "J_hat", "B": "B_hat"}
+
+SrmTable = table_of(SrmParams, "SrmTable", matched=(
+    bool, False, "a2 = a3 = 0: the plant is exactly the controller's model (convergence tests)"))
+
+
+def to_params(table: Any) -> SrmParams:
+    values = {k: getattr(table, k) for k in SrmParams.__dataclass_fields__}
+    p = SrmParams(**values)
+    return p.matched if table.matched else p
+
+
+def truth(sc: Scenario) -> dict[str, float]:
+    """The plant's r, c0 = psi_s a0, c1 = a1 / a0, J, B (the controller model's fundamental)."""
+    m = SrmModel.of(sc.plant_params())
+    return {"r": m.r, "c0": m.c0, "c1": m.c1, "J": m.j, "B": m.b}
+
+
+def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
+    """SRM adaptive laws: the physical parameters recovered from the estimated vector, against
+    the plant's fundamental (c0 = psi_s a0, c1 = a1/a0), as published on the bus."""
+    if not series or sc.controller.update_law == "known":
+        return {}
+    true = truth(sc)
+    m0 = SrmModel.of(sc.plant_params()).perturbed(sc.controller.model_error)
+    initial = {"r": m0.r, "c0": m0.c0, "c1": m0.c1, "J": m0.j, "B": m0.b}
+    out: dict[str, Any] = {}
+    for name, sig in ESTIMATE_NAMES.items():
+        vals = np.asarray(series[sig])
+        final = float(vals[-1])
+        out[name] = {"true": true[name], "initial": initial[name], "final": final,
+                     "rel_error": abs(final - true[name]) / abs(true[name]),
+                     "initial_rel_error": abs(initial[name] - true[name]) / abs(true[name])}
+    return out
+
+
+def estimates_plot(sc: Scenario, series: Series, trace: Trace, out: Path, plt: Any) -> Any:
+    """The five physical estimates against the plant's fundamental, relative."""
+    true = truth(sc)
+    te = np.asarray(series["t"])
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, sig in ESTIMATE_NAMES.items():
+        if sig in series:
+            ax.plot(te, np.asarray(series[sig]) / true[name] - 1.0, label=name)
+    ax.axhline(0.0, ls="--", color="k", lw=0.8)
+    ax.set_ylabel("estimate / truth - 1")
+    ax.set_xlabel("time [s]")
+    ax.legend(loc="upper right", ncol=5)
+    ax.grid(True, alpha=0.3)
+    fig.suptitle(f"{sc.name}: SRM estimates ({sc.controller.update_law}) against the "
+                 "plant's fundamental")
+    return fig
+
+
+def check(sc: Scenario) -> None:
+    c = sc.controller
+    k_a, k_w = c.lambda_p + c.lambda_w, c.lambda_p * c.lambda_w
+    if c.k_e0 >= k_a * k_w:
+        # s^3 + K_a s^2 + K_w s + K_e0 is stable only for K_e0 < K_a K_w (Routh)
+        raise ConfigError(f"controller.k_e0 = {c.k_e0:g} makes the SRM speed loop unstable: "
+                          f"it must stay below (lambda_p + lambda_w) lambda_p lambda_w = "
+                          f"{k_a * k_w:g}")
+
+
+KIND = register(MotorKind(
+    name="srm",
+    description="3-phase 6/4 switched reluctance motor, seed 000 (commutators, "
+                "feedback-linearizing control, five adaptive update laws)",
+    table=SrmTable,
+    to_params=to_params,
+    plant=SrmAdapter,
+    stage=SrmStage,
+    estimates=estimates,
+    current_series=("i_1", "i_2", "i_3"),
+    voltage_series=("u_1", "u_2", "u_3"),
+    ripple=True,
+    estimates_plot=estimates_plot,
+    check=check,
+))

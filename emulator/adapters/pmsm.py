@@ -1,0 +1,77 @@
+"""The PMSM (seed 001) behind a two-level bridge, as the emulator node drives it."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+from drive_hil.config import Scenario
+from drive_hil.models.pmsm import ESTIMATE_SETS
+from drive_hil.units import RPM
+from drive_hil.wire.transforms import dq_to_abc, inverse_park, park
+from emulator.adapters import PHASE_ANGLE
+from emulator.inverter import limit_star_voltage
+from emulator.plant import pmsm
+
+
+class PmsmAdapter:
+    """PMSM behind a two-level bridge: commands become a stationary-frame voltage vector
+    limited to v_dc / sqrt(3); outputs off is the zero voltage vector."""
+
+    trace_names = ("t", *pmsm.STATE_NAMES, "t_e", "t_load", "u_d", "u_q")
+    estimate_sets = ESTIMATE_SETS
+
+    def __init__(self, sc: Scenario) -> None:
+        self.sc = sc
+        self.base = sc.plant_params()
+        self.params = self.base
+        self.v_dc = sc.plant.v_dc
+
+    def initial(self) -> tuple[float, ...]:
+        return (0.0, 0.0, self.sc.plant.initial_speed_rpm * RPM, 0.0)
+
+    def stepper(self) -> Callable[..., Any]:
+        return pmsm.make_stepper(self.params, self.sc.run.control_period_s,
+                                 self.sc.plant.substeps)
+
+    def angle_speed(self, x: tuple[float, ...]) -> tuple[float, float]:
+        return x[pmsm.THETA_M], x[pmsm.OMEGA_M]
+
+    def phase_currents(self, x: tuple[float, ...]) -> tuple[float, float, float]:
+        return dq_to_abc(x[pmsm.I_D], x[pmsm.I_Q], self.params.n_p * x[pmsm.THETA_M])
+
+    def command(self, u_a: float, u_b: float, u_c: float) -> tuple[tuple[float, ...], bool]:
+        ua, ub, sat = limit_star_voltage(u_a, u_b, u_c, self.v_dc)
+        return (ua, ub), sat
+
+    def outputs_off(self) -> tuple[float, ...]:
+        return (0.0, 0.0)
+
+    def full_input(self, u: tuple[float, ...], t_load: float) -> tuple[float, ...]:
+        return (u[0], u[1], t_load)
+
+    def trace_row(self, t: float, x: tuple[float, ...], u: tuple[float, ...],
+                  t_load: float) -> tuple[float, ...]:
+        p = self.params
+        th = p.n_p * x[pmsm.THETA_M]
+        c, s = math.cos(th), math.sin(th)
+        return (t, *x, pmsm.torque(x[0], x[1], p), t_load, u[0] * c + u[1] * s,
+                -u[0] * s + u[1] * c)
+
+    def open_phase(self, x: tuple[float, ...], phase: str) -> tuple[float, ...]:
+        # the current along the open phase's axis is forced to zero (stiff open winding)
+        th = self.params.n_p * x[pmsm.THETA_M]
+        ia, ib = inverse_park(x[pmsm.I_D], x[pmsm.I_Q], th)
+        ang = PHASE_ANGLE[phase]
+        ux, uy = math.cos(ang), math.sin(ang)
+        dot = ia * ux + ib * uy
+        d, q = park(ia - dot * ux, ib - dot * uy, th)
+        return (d, q, x[2], x[3])
+
+    def drift(self, parameter: str, factor: float) -> None:
+        if parameter == "r_s":
+            self.params = dataclasses.replace(self.params, r_s=self.base.r_s * factor)
+        else:
+            self.params = dataclasses.replace(self.params, psi_m=self.base.psi_m * factor)

@@ -1,0 +1,69 @@
+"""The SRM (seed 000) behind three asymmetric half bridges, as the emulator node drives it."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+from drive_hil.config import Scenario
+from drive_hil.models.srm import ESTIMATE_SETS
+from drive_hil.units import RPM
+from emulator.adapters import PHASE_INDEX
+from emulator.plant import srm
+
+
+class SrmAdapter:
+    """SRM behind three asymmetric half bridges: each phase voltage limited to +-v_dc, the
+    current clamped at zero by the diodes; outputs off is every switch open, so a phase that
+    still carries current sees -v_dc through its diodes until the current is zero."""
+
+    trace_names = ("t", *srm.STATE_NAMES, "t_e", "t_load", "u_1", "u_2", "u_3")
+    estimate_sets = ESTIMATE_SETS
+
+    def __init__(self, sc: Scenario) -> None:
+        self.sc = sc
+        self.base = sc.plant_params()
+        self.params = self.base
+        self.v_dc = sc.plant.v_dc
+        self.open: set[int] = set()
+
+    def initial(self) -> tuple[float, ...]:
+        return (0.0, 0.0, 0.0, self.sc.plant.initial_speed_rpm * RPM, 0.0)
+
+    def stepper(self) -> Callable[..., Any]:
+        return srm.make_stepper(self.params, self.sc.run.control_period_s,
+                                self.sc.plant.substeps)
+
+    def angle_speed(self, x: tuple[float, ...]) -> tuple[float, float]:
+        return x[srm.THETA], x[srm.OMEGA]
+
+    def phase_currents(self, x: tuple[float, ...]) -> tuple[float, float, float]:
+        return x[0], x[1], x[2]
+
+    def command(self, u_a: float, u_b: float, u_c: float) -> tuple[tuple[float, ...], bool]:
+        v = self.v_dc
+        clipped = tuple(v if u > v else -v if u < -v else u for u in (u_a, u_b, u_c))
+        return clipped, clipped != (u_a, u_b, u_c)
+
+    def outputs_off(self) -> tuple[float, ...]:
+        return (-self.v_dc, -self.v_dc, -self.v_dc)
+
+    def full_input(self, u: tuple[float, ...], t_load: float) -> tuple[float, ...]:
+        if self.open:
+            u = tuple(-self.v_dc if k in self.open else u[k] for k in range(3))
+        return (u[0], u[1], u[2], t_load)
+
+    def trace_row(self, t: float, x: tuple[float, ...], u: tuple[float, ...],
+                  t_load: float) -> tuple[float, ...]:
+        return (t, *x, srm.torque(x, self.params), t_load, *u)  # type: ignore[arg-type]
+
+    def open_phase(self, x: tuple[float, ...], phase: str) -> tuple[float, ...]:
+        k = PHASE_INDEX[phase]
+        self.open.add(k)  # the bridge leg cannot drive it; the diodes take its current away
+        return x
+
+    def drift(self, parameter: str, factor: float) -> None:
+        if parameter != "r_s":
+            return
+        self.params = dataclasses.replace(self.params, r=self.base.r * factor)
