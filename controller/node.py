@@ -16,6 +16,7 @@ time against ``controller.compute_budget_s``, and can ask the emulator to leave 
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import time
@@ -26,8 +27,9 @@ import can
 
 from controller.stages import ControlStage
 from drive_hil.config import Scenario
+from drive_hil.errors import Interrupted
 from drive_hil.faults import WireFaults
-from drive_hil.timing import Clock, CycleMonitor, MonotonicClock, percentiles_us
+from drive_hil.timing import Clock, CycleMonitor, Durations, MonotonicClock, percentiles_us
 from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, accept
 from drive_hil.wire.frames import (
     FLAG_ERROR,
@@ -35,6 +37,7 @@ from drive_hil.wire.frames import (
     FLAG_FD,
     FLAG_REMOTE,
     FrameLink,
+    SentFrames,
     as_link,
 )
 from drive_hil.wire.protocol import Protocol
@@ -52,7 +55,7 @@ class ControllerResult:
     safe_answers: int
     rx_rejected: dict[str, int]
     e2e: dict[str, dict[str, int]]
-    compute_ns: list[int] = field(repr=False)
+    compute_ns: Durations = field(repr=False)
     compute_overruns: int
     emulator_state: int | None
     emulator_fault: int | None
@@ -64,6 +67,8 @@ class ControllerResult:
     nonfinite_outputs: int = 0
     estimator_resets: int = 0
     safe_outputs_on_silence: int = 0
+    answers_repeated: int = 0
+    link: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -84,6 +89,8 @@ class ControllerResult:
             "nonfinite_outputs": self.nonfinite_outputs,
             "safe_outputs_on_silence": self.safe_outputs_on_silence,
             "estimator_resets": self.estimator_resets,
+            "answers_repeated": self.answers_repeated,
+            "link": self.link,
             "emulator_state": self.emulator_state,
             "emulator_fault": self.emulator_fault,
         }
@@ -132,6 +139,9 @@ class ControllerNode:
         self.sim_time = 0.0
         self.estimates_sent = self.resets_sent = self.sent = self.safe_answers = 0
         self.answered: int | None = None  # the newest sample answered
+        self.last_command: tuple[int, tuple[float, float, float], int] | None = None
+        self.answers_repeated = 0
+        self.sent_frames = SentFrames()
 
     # ------------------------------------------------------------------ frames out
     def _emit(self, name: str, data: bytes) -> None:
@@ -141,8 +151,10 @@ class ControllerNode:
         else:
             frames = [(name, data)]
         for nm, d in frames:
-            self.link.send(self.proto.estimates.frame_id if nm == Protocol.ESTIMATES
-                           else self.proto.codecs[nm].frame_id, d)
+            fid = (self.proto.estimates.frame_id if nm == Protocol.ESTIMATES
+                   else self.proto.codecs[nm].frame_id)
+            self.sent_frames.add(fid, d)
+            self.link.send(fid, d)
 
     def _next(self, name: str) -> int:
         n = self._counters[name]
@@ -150,6 +162,7 @@ class ControllerNode:
         return n
 
     def _command(self, seq: int, u: tuple[float, float, float], enable: int) -> None:
+        self.last_command = (seq, u, enable)
         (la, ha), (lb, hb), (lc, hc) = self.volt_limits
         ua, ub, uc = u
         data = self.proto.command.pack(self._next(Protocol.COMMAND), seq,
@@ -180,7 +193,17 @@ class ControllerNode:
         if self.answered != seq:
             self._command(seq, ZERO, 0)
             self.safe_answers += 1
+        elif not self.realtime:
+            self._answer_again(seq)
         self.answered = seq
+
+    def _answer_again(self, seq: int) -> None:
+        """Lockstep: the emulator offered sample ``seq`` again (its answer was late or lost):
+        the same answer again, with a new E2E counter; the stage does not step twice."""
+        if self.last_command is not None and self.last_command[0] == seq:
+            _, u, enable = self.last_command
+            self._command(seq, u, enable)
+            self.answers_repeated += 1
 
     def _request_reset(self) -> None:
         data = self.proto.request.pack(self._next(Protocol.REQUEST),
@@ -201,13 +224,14 @@ class ControllerNode:
                          for name, cyc in ((p.ENCODER, dt), (p.CURRENTS, dt),
                                            (p.STATUS, sc.run.status_period_s))}
         self.rejected = {"unknown_id": 0, "other_axis": 0, "wrong_length": 0, "wrong_crc": 0,
-                         "out_of_range": 0, "e2e_sequence": 0, "error_or_remote": 0}
+                         "out_of_range": 0, "e2e_sequence": 0, "error_or_remote": 0,
+                         "foreign_sender": 0}
         self.pending: tuple[float, ...] | None = None
         self.pending_since = 0.0
         self.last_seq: int | None = None
         self.answered = None
         self.k = 0
-        self.compute: list[int] = []
+        self.compute = Durations()
         self.overruns = self.rx = self.samples = self.incomplete = 0
         self.nonfinite = self.silences = 0
         self.safe_on_silence = False
@@ -219,6 +243,7 @@ class ControllerNode:
         self.emu_fault: int | None = None
         self.safe_seen_at: float | None = None
         self.exit_reason: str | None = None
+        self.interrupted_by: int | None = None
         cpu0 = time.process_time()
         self.last_heard = time.monotonic()
         self.stage.reset()
@@ -235,6 +260,12 @@ class ControllerNode:
                     self._on_quiet(now)
                 else:
                     self._on_frame(frame, now)
+        except Interrupted as stop:
+            self.exit_reason = "interrupted"
+            self.interrupted_by = stop.signum
+            with contextlib.suppress(OSError, Interrupted):  # outputs off on the way out
+                if self.last_seq is not None:
+                    self._command((self.last_seq + 1) % self.proto.seq_modulo, ZERO, 0)
         finally:
             if gc_was:
                 gc.enable()
@@ -264,7 +295,9 @@ class ControllerNode:
     def _on_frame(self, frame: tuple[float, int, bytes, int], now: float) -> None:
         ts, fid, data, flags = frame
         if fid in self.own_ids:
-            return  # our own frames looped back (udp_multicast)
+            if not self.sent_frames.sent(fid, data):  # else our own, looped back
+                self.rejected["foreign_sender"] += 1  # another controller on this axis
+            return
         self.rx += 1
         if flags & (FLAG_ERROR | FLAG_REMOTE):
             self.rejected["error_or_remote"] += 1
@@ -337,8 +370,12 @@ class ControllerNode:
 
     def _control(self, sample: tuple[float, ...], currents: tuple[float, ...]) -> None:
         """One complete sample through the stage, and its command."""
-        t0 = self.clock.now_ns()
         seq = int(sample[self.i_seq])
+        if seq == self.answered and not self.realtime:  # offered again
+            self.pending = None
+            self._answer_again(seq)
+            return
+        t0 = self.clock.now_ns()
         k = seq if self.last_seq is None else self.k + self.proto.seq_delta(seq, self.last_seq)
         self.k, self.last_seq = k, seq
         self.sim_time = k * self.dt
@@ -354,7 +391,7 @@ class ControllerNode:
             self.stage.reset()
         self.answered = seq
         spent = self.clock.now_ns() - t0
-        self.compute.append(spent)
+        self.compute.add(spent)
         if spent > self.budget_ns:
             self.overruns += 1
         self.samples += 1
@@ -377,4 +414,6 @@ class ControllerNode:
             faults_injected=dict(self.wire.injected), cpu_s=cpu_s,
             nonfinite_outputs=self.nonfinite, safe_outputs_on_silence=self.silences,
             estimator_resets=self.stage.estimator_resets(),
+            answers_repeated=self.answers_repeated,
+            link=dict(self.link.stats()) if callable(getattr(self.link, "stats", None)) else {},
         )

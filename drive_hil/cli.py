@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from drive_hil.errors import HilError
+from drive_hil.errors import HilError, Interrupted
 
 EPILOG = "Exit status: 0 pass, 1 fail, 2 usage or configuration error."
 
@@ -115,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("drive-hil: interrupted", file=sys.stderr)
         return 130
+    except Interrupted as stop:
+        print("drive-hil: interrupted", file=sys.stderr)
+        return 128 + stop.signum
     except BrokenPipeError:  # output piped into head and the like
         sys.stderr.close()
         return 0
@@ -170,7 +173,7 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     report = runner.run_scenario(sc, spec, out, args.sets, args.lan, not args.no_plots,
                                  sys.stderr.isatty(), args.wall_timeout)
     _print_summary(report, out, args.quiet)
-    return 0 if report.get("passed") else 1
+    return int(report.get("exit_status", 0 if report.get("passed") else 1))
 
 
 def _replace_bus(argv: list[str], spec: str) -> list[str]:
@@ -189,7 +192,8 @@ def _replace_bus(argv: list[str], spec: str) -> list[str]:
 
 
 def _print_summary(report: dict, out: Path, quiet: bool) -> None:
-    verdict = "PASS" if report.get("passed") else "FAIL"
+    verdict = ("INTERRUPTED" if report.get("ended_by") == "interrupted"
+               else "PASS" if report.get("passed") else "FAIL")
     if not quiet:
         for c in report.get("criteria", []):
             v = c["value"]

@@ -58,13 +58,15 @@ class RunConfig:
     control_period_s: float = field(default=1e-4, metadata=_pos())
     duration_s: float = field(default=0.5, metadata=_pos())
     axis: int = field(default=0, metadata={"min": 0, "max": 7})
-    #: lockstep: longest wait for the command answering one sample
-    command_timeout_s: float = field(default=0.2, metadata=_pos())
+    #: lockstep: a sample whose answer has not come this long after it was offered is offered
+    #: again (a slow or stopped controller only costs wall time; see peer_timeout_s)
+    command_timeout_s: float = field(default=0.02, metadata=_pos())
     #: consecutive periods without a valid command before the latched safe state
     watchdog_periods: int = field(default=20, metadata={"min": 1, "max": 2000})
     #: longest wait for the first command (the controller may start after the emulator)
     startup_timeout_s: float = field(default=15.0, metadata=_pos())
-    #: controller: longest silence of the emulator before it gives up
+    #: longest total silence of the peer before a node gives up (the controller ends; the
+    #: emulator in lockstep latches PEER_LOST)
     peer_timeout_s: float = field(default=3.0, metadata=_pos())
     status_period_s: float = field(default=0.01, metadata=_pos())
     #: real time: busy-wait this long before each tick for a precise start (costs CPU)
@@ -76,6 +78,13 @@ class RunConfig:
     #: Python, so per-axis cost stays flat, and they are not counted. Elsewhere python-can
     #: filters after receiving (same counts, no saving).
     receive_filters: bool = False
+    #: real time on the host (docs/timing.md): SCHED_FIFO priority of both node processes
+    #: (1..99; absent: the normal scheduler), a CPU for each, memory locked (mlockall).
+    #: Where the host does not permit one, the node stops with a clear error.
+    realtime_priority: int | None = field(default=None, metadata={"min": 1, "max": 99})
+    emulator_cpu: int | None = field(default=None, metadata={"min": 0})
+    controller_cpu: int | None = field(default=None, metadata={"min": 0})
+    lock_memory: bool = False
 
 
 @dataclass(frozen=True)

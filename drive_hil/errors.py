@@ -19,3 +19,11 @@ class LeakRefused(HilError):
 
 class SignalRangeError(ValueError):
     """A physical value outside the range the DBC gives its signal."""
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived: a node stops at once, keeps its records, reports why."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum

@@ -66,6 +66,23 @@ def estimates(sc: Scenario, series: dict[str, list[float]],
     return motors.get(sc.motor.kind).estimates(sc, series, trace)
 
 
+def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None) -> list[str]:
+    """Frames on a node's own IDs that it did not send: another node of its kind on the axis
+    (two runs on one bus and axis, a forgotten ECU)."""
+    out = []
+    n = emu.get("rx_counters", {}).get("foreign_sender", 0)
+    if n:
+        out.append(f"another sender on axis {sc.run.axis}: {n} frames with the emulator's IDs "
+                   "(EncoderSample, PhaseCurrents, EmulatorStatus) that this emulator did not "
+                   "send: is a second emulator on the bus?")
+    n = (ctrl or {}).get("rx_rejected", {}).get("foreign_sender", 0)
+    if n:
+        out.append(f"another sender on axis {sc.run.axis}: {n} frames with the controller's "
+                   "IDs (VoltageCommand, ControllerEstimates, DriveRequest) that this "
+                   "controller did not send: is a second controller on the bus?")
+    return out
+
+
 def _criterion(name: str, value: float | None, limit: float) -> dict[str, Any]:
     ok = value is not None and math.isfinite(value) and value <= limit
     return {"name": name, "value": value, "limit": limit if math.isfinite(limit) else None,
@@ -122,6 +139,7 @@ def build_report(
         criteria.append(_criterion("torque_ripple", torque_ripple(sc, trace), cr.torque_ripple))
     if math.isfinite(cr.miss_rate):
         criteria.append(_criterion("miss_rate", misses / cycles, cr.miss_rate))
+    problems = [*problems, *second_senders(sc, emu, ctrl)]
     safe_ok = cr.safe_state_allowed or not emu["safe_state"]["entered"]
     passed = all(c["passed"] for c in criteria) and not problems and safe_ok
     return {
@@ -144,7 +162,9 @@ def build_report(
         "estimates": est,
         "latency_us": {k: emu["latency_us"][k] for k in ("p50", "p99", "max")},
         "latency_histogram": emu["latency_histogram"],
-        **({"tick_jitter_us": emu["tick_jitter_us"], "tick_misses": emu["tick_misses"]}
+        **({"tick_jitter_us": emu["tick_jitter_us"], "tick_misses": emu["tick_misses"],
+            "emulator_late_ticks": emu.get("emulator_late_ticks", emu["tick_misses"]),
+            "controller_late_commands": emu["commands"]["late"]}
            if "tick_jitter_us" in emu else {}),
         "deadline_misses": misses,
         "miss_rate": misses / cycles,

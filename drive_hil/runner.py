@@ -4,113 +4,200 @@ Each node subcommand (``drive-hil emulator``, ``drive-hil controller``) writes i
 to the output directory; ``run`` starts both, waits for them with a bound, and merges their
 files into ``report.json`` with plots. A node that crashes leaves the other to reach its
 bounded end (the emulator's watchdog, the controller's peer timeout), and ``run`` reports it.
+
+Whatever ends a run leaves its records: the emulator streams frames and trace to spool files
+(:mod:`drive_hil.records`) that ``run`` turns into the log and ``trace.npz`` even when the
+emulator was killed. SIGINT or SIGTERM to ``run`` (or its process group) stops both nodes
+within a second; the report says ``interrupted`` and ``run`` exits 130 or 143. The wall
+timeout sends SIGTERM, then SIGKILL after a grace period.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from drive_hil import motors
 from drive_hil.config import Scenario
-from drive_hil.errors import BusSpecError, LeakRefused
+from drive_hil.errors import BusSpecError, ConfigError, Interrupted, LeakRefused
 from drive_hil.host import netns
-from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_bus, receive_filters
+from drive_hil.host import realtime as host_realtime
+from drive_hil.records import (
+    FRAMES_SPOOL,
+    TRACE_NPZ,
+    TRACE_SPOOL,
+    RecordError,
+    StreamRecorder,
+    finalize,
+    has_spools,
+    remove_outputs,
+    write_log,
+)
+from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
 from drive_hil.wire.protocol import Protocol
 
 EMULATOR_JSON = "emulator.json"
 CONTROLLER_JSON = "controller.json"
-TRACE_NPZ = "trace.npz"
+REPORT_JSON = "report.json"
+#: a node gets this long after SIGTERM to write its records before SIGKILL
+GRACE_S = 5.0
+#: every file a run writes (the log file's name comes from the scenario)
+OUTPUTS = (EMULATOR_JSON, CONTROLLER_JSON, REPORT_JSON, TRACE_NPZ, FRAMES_SPOOL, TRACE_SPOOL,
+           "speed.png", "currents.png", "voltages.png", "estimates.png")
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
+def write_json(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default, allow_nan=False) + "\n")
+        tmp.replace(path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise RecordError(f"cannot write {path}: {exc.strerror or exc}") from exc
 
 
 def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer | np.floating):
-        return o.item()
-    if isinstance(o, float):
-        return None
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return _finite(float(o))
     raise TypeError(f"not JSON serializable: {type(o).__name__}")
 
 
-def write_log(frames: list[tuple[float, int, bytes, bool]], path: Path, channel: str) -> int:
-    """Write recorded frames with python-can's logger chosen by the file extension."""
-    frames = sorted(frames, key=lambda f: f[0])
-    with can.Logger(str(path)) as logger:
-        for ts, fid, data, is_rx in frames:
-            logger.on_message_received(
-                can.Message(timestamp=ts, arbitration_id=fid, data=data, is_extended_id=False,
-                            is_rx=is_rx, channel=channel)
-            )
-    return len(frames)
+def _finite(x: float) -> float | None:
+    return x if x == x and abs(x) != float("inf") else None
+
+
+def _clean(o: Any) -> Any:
+    """NaN and infinities become null: report.json is strict JSON."""
+    if isinstance(o, float):
+        return _finite(o)
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    return o
+
+
+def prepare_out(out: Path, sc: Scenario) -> None:
+    """``out`` exists as a writable folder, without the files of an earlier run."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create it: {exc.strerror or exc}") from exc
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out}: not writable")
+    remove_outputs(out, (*OUTPUTS, sc.run.log_file))
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`Interrupted` in this process while inside."""
+    def handler(signum: int, frame: Any) -> None:
+        raise Interrupted(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def exit_status_for(signum: int | None, passed: bool) -> int:
+    if signum is not None:
+        return 128 + signum
+    return 0 if passed else 1
 
 
 # ----------------------------------------------------------------------------- node processes
 
 
-def _filters(sc: Scenario, role: str) -> dict[str, Any]:
-    """``run.receive_filters``: the bus opens with the node's filters, so that no foreign
-    frame is queued before the node exists."""
-    if not sc.run.receive_filters:
-        return {}
-    p = Protocol(sc.run.axis)
-    ids = p.emulator_rx_ids() if role == "emulator" else p.controller_rx_ids()
-    return {"can_filters": receive_filters(ids)}
+def _link(sc: Scenario, spec: BusSpec, lan: bool, role: str) -> Any:
+    """The node's frame link, with its receive filters from the first frame
+    (``run.receive_filters``)."""
+    ids = None
+    if sc.run.receive_filters:
+        p = Protocol(sc.run.axis)
+        ids = p.emulator_rx_ids() if role == "emulator" else p.controller_rx_ids()
+    return open_link(spec, lan=lan, axis=sc.run.axis, receive_ids=ids)
 
 
 def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
                          progress: bool, standalone: bool = False) -> int:
-    out.mkdir(parents=True, exist_ok=True)
-    bus = open_bus(spec, lan=lan, **_filters(sc, "emulator"))
+    if standalone:
+        prepare_out(out, sc)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+    applied = host_realtime.apply(sc, "emulator")
+    link = _link(sc, spec, lan, "emulator")
+    plant = motors.get(sc.motor.kind).plant(sc)
+    recorder = StreamRecorder(out, plant.trace_names)
     try:
-        result = motors.emulator_node(sc, bus, progress=progress).run()
+        with interruptible():
+            result = motors.emulator_node(sc, link, plant=plant, progress=progress,
+                                          recorder=recorder).run()
     finally:
-        bus.shutdown()
+        link.close()
+        recorder.close()
     summary = result.summary()
     summary["log_file"] = sc.run.log_file
     summary["pid"] = os.getpid()
-    summary["log_frames"] = write_log(result.frames, out / sc.run.log_file, str(spec))
-    np.savez_compressed(out / TRACE_NPZ, **result.trace)  # type: ignore[arg-type]
-    _write_json(out / EMULATOR_JSON, summary)
-    if standalone:
-        # run alone (a foreign controller on the bus): the emulator's own verdict and report
-        from drive_hil.report import build_report
+    summary["log_frames"] = recorder.frame_count
+    summary["host_realtime"] = applied
+    write_json(out / EMULATOR_JSON, _clean(summary))
+    if not standalone:
+        return 0 if result.exit_reason == "finished" else 1
+    # run alone (a foreign controller on the bus): the emulator's own verdict and report
+    finalize(out, sc.run.log_file)
+    from drive_hil.report import build_report
 
-        problems = [] if result.exit_reason == "finished" else [
-            f"emulator ended: {result.exit_reason}"]
-        report = build_report(sc, str(spec), json.loads(json.dumps(summary, default=str)),
-                              None, result.trace, {"emulator": os.getpid(), "controller": None},
-                              result.wall_time_s, problems)
-        report["log_file"] = str(out / sc.run.log_file)
-        _write_json(out / "report.json", report)
-        return 0 if report["passed"] else 1
-    return 0 if result.exit_reason == "finished" else 1
+    problems = [] if result.exit_reason == "finished" else [
+        f"emulator ended: {result.exit_reason}"]
+    trace = _load_trace(out)
+    report = build_report(sc, str(spec), json.loads(json.dumps(_clean(summary), default=str)),
+                          None, trace, {"emulator": os.getpid(), "controller": None},
+                          result.wall_time_s, problems)
+    report["log_file"] = str(out / sc.run.log_file)
+    write_json(out / REPORT_JSON, _clean(report))
+    return exit_status_for(result.interrupted_by, bool(report["passed"]))
 
 
 def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) -> int:
     out.mkdir(parents=True, exist_ok=True)
-    bus = open_bus(spec, lan=lan, **_filters(sc, "controller"))
+    applied = host_realtime.apply(sc, "controller")
+    link = _link(sc, spec, lan, "controller")
     try:
-        result = motors.controller_node(sc, bus).run()
+        with interruptible():
+            result = motors.controller_node(sc, link).run()
     finally:
-        bus.shutdown()
+        link.close()
     summary = result.summary()
     summary["pid"] = os.getpid()
-    _write_json(out / CONTROLLER_JSON, summary)
+    summary["host_realtime"] = applied
+    write_json(out / CONTROLLER_JSON, _clean(summary))
     return 0 if result.exit_reason == "finished" else 1
+
+
+def _load_trace(out: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(out / TRACE_NPZ) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError):
+        return {"t": np.zeros(0)}
 
 
 # ----------------------------------------------------------------------------- drive-hil run
@@ -128,23 +215,32 @@ def needs_namespace(spec: BusSpec, lan: bool) -> bool:
 
 
 def reexec_in_namespace(argv: list[str]) -> int:
-    """Run this same command again inside a private network namespace; return its status."""
+    """Run this same command again inside a private network namespace; return its status.
+    SIGINT and SIGTERM are passed on to it, and its status is ours (128 + N for signal N)."""
     if os.environ.get(netns.ENV_MARK):
         raise LeakRefused("inside the private namespace, udp_multicast is still not confined")
     netns.probe()
     env = {**os.environ, netns.ENV_MARK: "1"}
-    cmd = [*netns.unshare_argv(), sys.executable, "-m", "drive_hil.cli", *argv]
+    cmd = [*netns.unshare_argv(), sys.executable, "-P", "-m", "drive_hil.cli", *argv]
     proc = subprocess.Popen(cmd, env=env)
+
+    def forward(signum: int, frame: Any) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signum)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return proc.wait()
-    except KeyboardInterrupt:
-        proc.send_signal(signal.SIGINT)
-        return proc.wait(timeout=30)
+        code = proc.wait()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 128 - code if code < 0 else code
 
 
 def _node_cmd(role: str, sc: Scenario, spec: BusSpec, out: Path, sets: list[str],
               lan: bool) -> list[str]:
-    cmd = [sys.executable, "-m", "drive_hil.cli", role, sc.source, "--bus", str(spec),
+    # -P: the working directory is not on sys.path, so a user's controller.py cannot shadow ours
+    cmd = [sys.executable, "-P", "-m", "drive_hil.cli", role, sc.source, "--bus", str(spec),
            "--out", str(out)]
     for s in sets:
         cmd += ["--set", s]
@@ -167,9 +263,53 @@ def _describe_exit(role: str, code: int | None) -> str | None:
     return None
 
 
+class _Children:
+    """The two node processes: signals to ``run`` reach them, and they are always reaped."""
+
+    def __init__(self) -> None:
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.signum: int | None = None
+        self.timed_out = False
+
+    def start(self, role: str, cmd: list[str], env: dict[str, str]) -> None:
+        self.procs[role] = subprocess.Popen(cmd, env=env)
+
+    def signal_all(self, signum: int) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signum)
+
+    def on_signal(self, signum: int, frame: Any) -> None:
+        self.signum = signum
+        self.signal_all(signal.SIGTERM if signum == signal.SIGTERM else signal.SIGINT)
+
+    def wait(self, deadline: float) -> dict[str, int | None]:
+        stop_at: float | None = None
+        while True:
+            if all(p.poll() is not None for p in self.procs.values()):
+                break
+            now = time.monotonic()
+            if self.signum is not None and stop_at is None:
+                stop_at = now + GRACE_S
+            if stop_at is None and now >= deadline:
+                self.timed_out = True
+                self.signal_all(signal.SIGTERM)
+                stop_at = now + GRACE_S
+            if stop_at is not None and now >= stop_at:
+                self.signal_all(signal.SIGKILL)
+                for p in self.procs.values():
+                    p.wait()
+                break
+            time.sleep(0.02)
+        return {r: (None if self.timed_out and p.returncode in (-9, -15) else p.returncode)
+                for r, p in self.procs.items()}
+
+
 def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: bool,
                  plots: bool, progress: bool, wall_timeout_s: float) -> dict[str, Any]:
-    """Start both nodes, wait (bounded), merge their outputs; returns the report."""
+    """Start both nodes, wait (bounded), merge their outputs; returns the report (its
+    ``exit_status`` is what ``drive-hil run`` exits with)."""
     from drive_hil.report import build_report
 
     if spec.interface == "virtual":
@@ -177,54 +317,66 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
             "the virtual interface connects buses inside one process only; `drive-hil run` "
             "starts two processes: use udp_multicast or socketcan"
         )
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in (EMULATOR_JSON, CONTROLLER_JSON, TRACE_NPZ, "report.json"):
-        (out / stale).unlink(missing_ok=True)
+    prepare_out(out, sc)
+    host_realtime.check(sc)
     t0 = time.monotonic()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    ctrl_p = subprocess.Popen(_node_cmd("controller", sc, spec, out, sets, lan), env=env)
-    emu_cmd = _node_cmd("emulator", sc, spec, out, sets, lan)
-    if progress:
-        emu_cmd.append("--progress")
-    emu_p = subprocess.Popen(emu_cmd, env=env)
-    deadline = t0 + wall_timeout_s
-    codes: dict[str, int | None] = {}
-    for role, proc in (("emulator", emu_p), ("controller", ctrl_p)):
-        try:
-            codes[role] = proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    kids = _Children()
+    old = {s: signal.signal(s, kids.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        kids.start("controller", _node_cmd("controller", sc, spec, out, sets, lan), env)
+        emu_cmd = _node_cmd("emulator", sc, spec, out, sets, lan)
+        if progress:
+            emu_cmd.append("--progress")
+        kids.start("emulator", emu_cmd, env)
+        codes = kids.wait(t0 + wall_timeout_s)
+    finally:
+        kids.signal_all(signal.SIGKILL)  # nothing outlives run, whatever happened
+        for proc in kids.procs.values():
             proc.wait()
-            codes[role] = None
+        for s, h in old.items():
+            signal.signal(s, h)
     wall = time.monotonic() - t0
-    problems = [p for r, c in codes.items() if (p := _describe_exit(r, c))]
+    pids: dict[str, int | None] = {r: proc.pid for r, proc in kids.procs.items()}
+    problems = [why for r, c in codes.items() if (why := _describe_exit(r, c))]
+    ended_by = ("interrupted" if kids.signum is not None
+                else "wall_timeout" if kids.timed_out else None)
+    if kids.timed_out:
+        problems.insert(0, f"wall timeout: the run was stopped after {wall_timeout_s:g} s")
+    if kids.signum is not None:
+        problems.insert(0, f"interrupted by {signal.Signals(kids.signum).name}")
+    log_frames = finalize(out, sc.run.log_file) if has_spools(out) else None
     emu = _read_json(out / EMULATOR_JSON)
     ctrl = _read_json(out / CONTROLLER_JSON)
+    trace = _load_trace(out)
     if emu is None:
-        problems.append("the emulator wrote no results")
-        report: dict[str, Any] = {"scenario": sc.name, "passed": False, "problems": problems,
-                                  "processes": {"emulator": emu_p.pid, "controller": ctrl_p.pid}}
-        _write_json(out / "report.json", report)
-        return report
-    if ctrl is None:
-        problems.append("the controller wrote no results")
-    elif ctrl.get("exit_reason") != "finished":
-        problems.append(f"controller ended: {ctrl.get('exit_reason')}")
-    if emu.get("exit_reason") != "finished":
-        problems.append(f"emulator ended: {emu.get('exit_reason')}"
-                        + (f" ({emu['safe_state']['reason']})" if emu["safe_state"]["entered"]
+        problems.append("the emulator wrote no results"
+                        + (" (its frames and trace up to the end are kept)" if log_frames
                            else ""))
-    with np.load(out / TRACE_NPZ) as z:
-        trace = {k: z[k] for k in z.files}
-    report = build_report(sc, str(spec), emu, ctrl, trace,
-                          {"emulator": emu_p.pid, "controller": ctrl_p.pid}, wall, problems)
-    report["log_file"] = str(out / sc.run.log_file)
-    if plots:
-        from drive_hil.plots import write_plots
+        report: dict[str, Any] = {"scenario": sc.name, "passed": False, "problems": problems,
+                                  "ended_by": ended_by or "emulator_failed",
+                                  "processes": pids, "log_frames": log_frames,
+                                  "log_file": str(out / sc.run.log_file)}
+    else:
+        if ctrl is None:
+            problems.append("the controller wrote no results")
+        elif ctrl.get("exit_reason") != "finished":
+            problems.append(f"controller ended: {ctrl.get('exit_reason')}")
+        if emu.get("exit_reason") != "finished":
+            problems.append(f"emulator ended: {emu.get('exit_reason')}"
+                            + (f" ({emu['safe_state']['reason']})"
+                               if emu["safe_state"]["entered"] else ""))
+        report = build_report(sc, str(spec), emu, ctrl, trace, pids, wall, problems)
+        report["ended_by"] = ended_by or emu.get("exit_reason")
+        report["log_file"] = str(out / sc.run.log_file)
+        if plots and trace["t"].size:
+            from drive_hil.plots import write_plots
 
-        report["plots"] = [str(p) for p in write_plots(sc, trace, out,
-                                                       emu.get("estimates_series"))]
-    _write_json(out / "report.json", report)
+            report["plots"] = [str(p) for p in write_plots(sc, trace, out,
+                                                           emu.get("estimates_series"))]
+    report["exit_status"] = (2 if kids.signum is None and 2 in codes.values()
+                             else exit_status_for(kids.signum, bool(report.get("passed"))))
+    write_json(out / REPORT_JSON, _clean(report))
     return report
 
 
@@ -235,3 +387,6 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
     return data if isinstance(data, dict) else None
 
+
+__all__ = ["Interrupted", "run_controller_process", "run_emulator_process", "run_scenario",
+           "write_json", "write_log"]

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Clock", "CycleMonitor", "MonotonicClock", "histogram_us", "percentiles_us"]
+__all__ = ["Clock", "CycleMonitor", "Durations", "MonotonicClock", "histogram_us",
+           "percentiles_us"]
 
 
 class Clock(Protocol):
@@ -27,9 +29,54 @@ class MonotonicClock:
         return time.time()
 
 
-def percentiles_us(samples_ns: Sequence[int] | np.ndarray) -> dict[str, float | None]:
+class Durations:
+    """Durations in ns in constant memory, for runs of any length: the count, the exact
+    maximum and a histogram of bins 1 % wide from 100 ns to 100 s, from which percentiles come
+    within 1 % (:func:`percentiles_us` and :func:`histogram_us` take it like a list)."""
+
+    LO_NS = 100.0
+    RATIO = 1.01
+    BINS = int(math.log(1e11 / LO_NS) / math.log(RATIO)) + 2
+
+    __slots__ = ("count", "counts", "max")
+
+    def __init__(self) -> None:
+        self.counts = [0] * self.BINS
+        self.count = 0
+        self.max = 0
+
+    def add(self, ns: int) -> None:
+        self.count += 1
+        if ns > self.max:
+            self.max = ns
+        i = 0 if ns <= 100 else int(_LOG(ns * 0.01) * _INV_LOG_RATIO) + 1
+        self.counts[i if i < self.BINS else self.BINS - 1] += 1
+
+    def values_ns(self) -> np.ndarray:
+        """One representative value per sample (its bin's geometric centre, the maximum for
+        the top one), in order: what the percentile and histogram functions need."""
+        c = np.asarray(self.counts)
+        centre = self.LO_NS * self.RATIO ** (np.arange(self.BINS) - 0.5)
+        centre[0] = self.LO_NS
+        out = np.repeat(np.minimum(centre, self.max), c)
+        if out.size:
+            out[-1] = self.max
+        return out
+
+
+_LOG = math.log
+_INV_LOG_RATIO = 1.0 / math.log(Durations.RATIO)
+
+
+def _samples(samples_ns: Sequence[int] | np.ndarray | Durations) -> np.ndarray:
+    if isinstance(samples_ns, Durations):
+        return samples_ns.values_ns()
+    return np.asarray(samples_ns, dtype=np.float64)
+
+
+def percentiles_us(samples_ns: Sequence[int] | np.ndarray | Durations) -> dict[str, float | None]:
     """p50/p99/max of durations given in ns, in microseconds (None where there are none)."""
-    a = np.asarray(samples_ns, dtype=np.float64)
+    a = _samples(samples_ns)
     if a.size == 0:
         return {"p50": None, "p99": None, "max": None, "count": 0}
     p50, p99 = np.percentile(a, [50, 99])
@@ -41,8 +88,9 @@ def percentiles_us(samples_ns: Sequence[int] | np.ndarray) -> dict[str, float | 
     }
 
 
-def histogram_us(samples_ns: Sequence[int] | np.ndarray, bins: int = 40) -> dict[str, list[float]]:
-    a = np.asarray(samples_ns, dtype=np.float64) * 1e-3
+def histogram_us(samples_ns: Sequence[int] | np.ndarray | Durations,
+                 bins: int = 40) -> dict[str, list[float]]:
+    a = _samples(samples_ns) * 1e-3
     if a.size == 0:
         return {"edges_us": [], "counts": []}
     hi = float(np.percentile(a, 99.9)) or 1.0

@@ -21,8 +21,10 @@ and record every frame sent and received (not the node's own echoes).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
+import signal
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,11 +33,28 @@ import can
 import numpy as np
 
 from drive_hil.config import Scenario
+from drive_hil.errors import Interrupted
 from drive_hil.faults import PlantFaults, WireFaults
-from drive_hil.timing import Clock, CycleMonitor, MonotonicClock, histogram_us, percentiles_us
+from drive_hil.records import MemoryRecorder, StreamRecorder
+from drive_hil.timing import (
+    Clock,
+    CycleMonitor,
+    Durations,
+    MonotonicClock,
+    histogram_us,
+    percentiles_us,
+)
 from drive_hil.units import RPM, TWO_PI
 from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, accept
-from drive_hil.wire.frames import FLAG_ERROR, FLAG_REMOTE, FOREIGN, Frame, FrameLink, as_link
+from drive_hil.wire.frames import (
+    FLAG_ERROR,
+    FLAG_REMOTE,
+    FOREIGN,
+    Frame,
+    FrameLink,
+    SentFrames,
+    as_link,
+)
 from drive_hil.wire.protocol import Protocol
 from emulator.adapters import PlantAdapter
 from emulator.load import LoadProfile
@@ -48,6 +67,8 @@ class RxCounters:
     unknown_id: int = 0
     other_axis: int = 0
     own_echo: int = 0
+    #: frames with this emulator's own IDs that it did not send: another emulator on the axis
+    foreign_sender: int = 0
     error_or_remote: int = 0
     wrong_length: int = 0
     wrong_crc: int = 0
@@ -80,8 +101,9 @@ class EmulatorResult:
     safe_state: dict[str, Any]
     rx_counters: RxCounters
     e2e: dict[str, dict[str, int]]
-    latency_ns: list[int]
-    tick_lateness_ns: list[int]
+    latency_ns: Durations
+    tick_lateness_ns: Durations
+    #: the plant trace by column (in memory with a MemoryRecorder; empty when streamed)
     trace: dict[str, np.ndarray]
     timing: dict[str, Any] = field(default_factory=dict)
     faults_injected: dict[int, int] = field(default_factory=dict)
@@ -89,6 +111,13 @@ class EmulatorResult:
     events: list[dict[str, Any]] = field(default_factory=list)
     cpu_s: float = 0.0
     frames: list[tuple[float, int, bytes, bool]] = field(repr=False, default_factory=list)
+    tick_misses: int = 0
+    link: dict[str, int] = field(default_factory=dict)
+    interrupted_by: int | None = None
+    reoffers: int = 0
+    realtime_would_miss: int = 0
+    #: samples not answered in time because the emulator itself published them late
+    emulator_misses: int = 0
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -106,6 +135,8 @@ class EmulatorResult:
                 "deadline_misses": self.deadline_misses,
                 "output_disabled": self.output_disabled_cycles,
                 "voltage_saturated": self.voltage_saturated_cycles,
+                "reoffers": self.reoffers,
+                "realtime_would_miss": self.realtime_would_miss,
             },
             "rx_counters": {**self.rx_counters.__dict__, "rejected": self.rx_counters.rejected},
             "e2e": self.e2e,
@@ -116,13 +147,16 @@ class EmulatorResult:
             "timing": self.timing,
             "faults_injected": {str(k): v for k, v in self.faults_injected.items()},
             "estimates_series": self.estimates_series,
+            "link": self.link,
         }
         if self.mode == "realtime":
             out["tick_jitter_us"] = {k: v for k, v in percentiles_us(self.tick_lateness_ns).items()
                                      if k != "count"}
-            period_ns = None if not self.cycles else self.sim_time_s / self.cycles * 1e9
-            out["tick_misses"] = int(sum(1 for x in self.tick_lateness_ns
-                                         if period_ns and x > period_ns))
+            out["tick_misses"] = self.tick_misses
+            # the emulator's own lateness (a tick that ran into the next period), apart from
+            # the commands that came after their deadline (commands.late)
+            out["emulator_late_ticks"] = self.tick_misses
+            out["commands"]["emulator_misses"] = self.emulator_misses
         return out
 
 
@@ -139,7 +173,8 @@ class EmulatorNode:
     """Wraps the plant as a CAN node. Takes any :class:`can.BusABC` and a clock."""
 
     def __init__(self, scenario: Scenario, bus: can.BusABC | FrameLink, plant: PlantAdapter,
-                 clock: Clock | None = None, progress: bool = False) -> None:
+                 clock: Clock | None = None, progress: bool = False,
+                 recorder: MemoryRecorder | StreamRecorder | None = None) -> None:
         self.sc = scenario
         self.link = as_link(bus)
         self.clock = clock or MonotonicClock()
@@ -149,6 +184,9 @@ class EmulatorNode:
         self.plant = plant
         self.load = LoadProfile(scenario.load, scenario.run.seed)
         self.dt = scenario.run.control_period_s
+        self.period_ns = round(self.dt * 1e9)
+        self.heard_ns = 0
+        self.interrupted_by: int | None = None
         self.substeps = scenario.plant.substeps
         self.v_dc = scenario.plant.v_dc
         self.i_max = scenario.plant.max_current_a
@@ -171,7 +209,8 @@ class EmulatorNode:
         self.e2e = {n: E2EReceiver(max_delta_counter=3)
                     for n in (p.COMMAND, p.ESTIMATES, p.REQUEST)}
         self.rx = RxCounters()
-        self.frames: list[tuple[float, int, bytes, bool]] = []
+        self.sent_frames = SentFrames()
+        self.rec = recorder if recorder is not None else MemoryRecorder(plant.trace_names)
         self.counters = dict.fromkeys(p.codecs, 0)
         self.tx = 0
         self.rx_total = 0
@@ -204,7 +243,8 @@ class EmulatorNode:
 
     def _emit(self, fid: int, data: bytes) -> None:
         # stamped as it goes onto the bus: an answer can never seem older than its question
-        self.frames.append((self.clock.wall_s(), fid, data, False))
+        self.rec.frame(self.clock.wall_s(), fid, data, False)
+        self.sent_frames.add(fid, data)
         self.link.send(fid, data)
         self.tx += 1
 
@@ -237,10 +277,14 @@ class EmulatorNode:
         """A valid VoltageCommand of this axis, or None (anything else is counted)."""
         ts, fid, data, flags = frame
         if fid in self.own_ids and not flags & FOREIGN:
-            self.rx.own_echo += 1  # udp_multicast loops our own frames back
+            if self.sent_frames.sent(fid, data):
+                self.rx.own_echo += 1  # udp_multicast loops our own frames back
+            else:
+                self.rx.foreign_sender += 1
             return None
         self.rx_total += 1
-        self.frames.append((ts, fid, data, True))
+        self.heard_ns = self.clock.now_ns()
+        self.rec.frame(ts, fid, data, True)
         if flags & (FLAG_ERROR | FLAG_REMOTE):
             self.rx.error_or_remote += 1
             return None
@@ -349,14 +393,36 @@ class EmulatorNode:
         return None, sent
 
     def run(self) -> EmulatorResult:
-        sc, clock = self.sc, self.clock
+        clock = self.clock
         x = self.plant.initial()
         self.wall0 = clock.now_ns()
         self.cpu0 = time.process_time()
-        self.latency: list[int] = []
-        self.lateness: list[int] = []
-        self.trace: list[tuple[float, ...]] = []
-        self.counts = {"used": 0, "late": 0, "disabled": 0, "saturated": 0, "misses": 0}
+        self.latency = Durations()
+        self.lateness = Durations()
+        self.tick_misses = 0
+        self.counts = {"used": 0, "late": 0, "disabled": 0, "saturated": 0, "misses": 0,
+                       "would_miss": 0, "reoffers": 0, "emulator_misses": 0}
+        self.cycle = 0
+        self.heard_ns = clock.now_ns()
+        try:
+            return self._run(x)
+        except Interrupted as stop:
+            return self._interrupted(stop.signum)
+
+    def _interrupted(self, signum: int) -> EmulatorResult:
+        """SIGINT or SIGTERM: outputs off, the controller told, the records kept."""
+        self.interrupted_by = signum
+        if self.state is not self.S.SAFE_STATE:
+            self.state, self.fault = self.S.SAFE_STATE, self.F.NONE
+        self.events.append({"at_s": round(self.cycle * self.dt, 9), "event": "interrupted",
+                            "signal": signal.Signals(signum).name})
+        with contextlib.suppress(OSError, Interrupted):
+            for _ in range(3):
+                self._send_status(self.cycle * self.dt)
+        return self._result("interrupted", self.cycle)
+
+    def _run(self, x: tuple[float, ...]) -> EmulatorResult:
+        sc, clock = self.sc, self.clock
         first, sent_ns = self._handshake(x)
         if first is None:
             self.state, self.fault = self.S.SAFE_STATE, self.F.COMMAND_TIMEOUT
@@ -364,7 +430,7 @@ class EmulatorNode:
                                 "reason": f"no controller answered within "
                                           f"{sc.run.startup_timeout_s} s"})
             return self._result("no_controller", 0)
-        self.latency.append(clock.now_ns() - sent_ns)
+        self.latency.add(clock.now_ns() - sent_ns)
         self.state = self.S.RUNNING
         if sc.run.mode == "realtime":
             _set_timer_slack(1)
@@ -409,24 +475,21 @@ class EmulatorNode:
             x, drift_step = self.plant_faults.plant(self.plant, x, t)
             step = drift_step or step
         t_l = self.load(t)
-        self.trace.append(self.plant.trace_row(t, x, u, t_l))
+        self.rec.row(self.plant.trace_row(t, x, u, t_l))
         new: tuple[float, ...] = step(x, self.plant.full_input(u, t_l))
         return new
 
     def _run_lockstep(self, x: tuple[float, ...], first: tuple[float, ...], sent_ns: int) -> int:
-        sc, clock, dt = self.sc, self.clock, self.dt
+        sc, dt = self.sc, self.dt
         modulo = self.proto.seq_modulo
         n = sc.cycles
-        timeout_ns = round(sc.run.command_timeout_s * 1e9)
         status_every = max(1, round(sc.run.status_period_s / dt))
-        watchdog = sc.run.watchdog_periods
-        period_ns = round(dt * 1e9)
         step = self.plant.stepper()
         bar = _progress(n, self.progress)
         u = self._apply(first)
-        consecutive = 0
         n_done = n
         for k in range(n):
+            self.cycle = k
             t = k * dt
             self.sim_time = t
             if k:
@@ -435,21 +498,9 @@ class EmulatorNode:
                 self._send_sensors(k % modulo, x, t)
                 if self.wire.active:
                     self._flush_delayed()
-                sent_ns = clock.now_ns()
-                cmd = self._receive_command(k % modulo, sent_ns + timeout_ns)
+                cmd = self._await_answer(k, x, t)
                 if cmd is not None:
-                    lat = clock.now_ns() - sent_ns
-                    self.latency.append(lat)
-                    if lat > period_ns:
-                        self.counts["late"] += 1
-                    consecutive = 0
                     u = self._apply(cmd)
-                else:
-                    self.commands_lost += 1
-                    consecutive += 1
-                    if consecutive >= watchdog:
-                        self._enter_safe(t, self.F.COMMAND_TIMEOUT,
-                                         f"no valid command for {watchdog} periods")
             self._trip(x, t)
             if self.state is self.S.SAFE_STATE:  # lockstep: the run ends here
                 n_done = k
@@ -459,8 +510,46 @@ class EmulatorNode:
                 bar.update(256 if k else 1)
         if bar is not None:
             bar.close()
-        self.counts["misses"] = self.counts["late"] + self.commands_lost
         return n_done
+
+    def _await_answer(self, k: int, x: tuple[float, ...], t: float) -> tuple[float, ...] | None:
+        """Lockstep: the valid command answering sample k, however long the controller takes.
+
+        A sample whose answer has not come within ``run.command_timeout_s`` is offered again
+        (the same sample, new E2E counters; drive-hil's controller answers a repeated sample
+        with the answer it gave, so a slow or stopped controller changes nothing but the wall
+        time). Only total silence of ``run.peer_timeout_s`` (PEER_LOST), or
+        ``run.watchdog_periods`` offers answered by nothing valid (COMMAND_INVALID), end the
+        run in the safe state."""
+        clock, run = self.clock, self.sc.run
+        seq = k % self.proto.seq_modulo
+        timeout_ns = round(run.command_timeout_s * 1e9)
+        first_ns = clock.now_ns()
+        invalid_offers = 0
+        while True:
+            offer_ns = clock.now_ns()
+            cmd = self._receive_command(seq, offer_ns + timeout_ns)
+            now = clock.now_ns()
+            if cmd is not None:
+                lat = now - first_ns
+                self.latency.add(lat)
+                if lat > self.period_ns:  # what a real-time run at this period would miss
+                    self.counts["would_miss"] += 1
+                return cmd
+            if now - self.heard_ns >= run.peer_timeout_s * 1e9:
+                self.commands_lost += 1
+                self._enter_safe(t, self.F.PEER_LOST, f"the controller was silent for "
+                                 f"{run.peer_timeout_s:g} s (no frame at all)")
+                return None
+            if self.heard_ns > offer_ns:  # it answered, but nothing valid for this sample
+                invalid_offers += 1
+                if invalid_offers >= run.watchdog_periods:
+                    self.commands_lost += 1
+                    self._enter_safe(t, self.F.COMMAND_INVALID, f"no valid command answering "
+                                     f"sample {k} in {invalid_offers} offers")
+                    return None
+            self.counts["reoffers"] += 1
+            self._send_sensors(seq, x, t)
 
     def _run_realtime(self, x: tuple[float, ...], first: tuple[float, ...]) -> int:
         sc, clock, dt, link = self.sc, self.clock, self.dt, self.link
@@ -481,17 +570,25 @@ class EmulatorNode:
         t0 = clock.now_ns()
         due = t0
         reset_after = sc.run.watchdog_periods  # ticks a reset must hold before re-arming
+        # frames carry wall-clock stamps (the kernel's where the link has them): the offset
+        # puts them on this clock, so a command's lateness is its arrival against its deadline
+        wall_to_clock = clock.now_ns() - round(clock.wall_s() * 1e9)
         for k in range(1, n + 1):
+            self.cycle = k - 1
             due += period_ns
-            while True:  # until tick k: take commands as they come
+            while True:  # until tick k take commands as they come, and drain the bus even
+                # when this tick is late: a late emulator must not leave commands unread
                 now = clock.now_ns()
                 rem = due - now - spin_ns
-                if rem <= 0:
-                    break
-                frame = link.recv(rem * 1e-9)
+                frame = link.recv(rem * 1e-9 if rem > 0 else 0.0)
                 if frame is None:
+                    if rem <= 0:
+                        break
                     continue
-                rx_ns = clock.now_ns()
+                rx_ns = round(frame[0] * 1e9) + wall_to_clock
+                read_ns = clock.now_ns()
+                if not read_ns - 1_000_000_000 < rx_ns <= read_ns:
+                    rx_ns = read_ns  # no usable stamp: the time it was read
                 cmd = self._classify(frame)
                 if cmd is None:
                     continue
@@ -504,8 +601,11 @@ class EmulatorNode:
                 if answered < 0:
                     self.rx.stale_command += 1
                     continue
-                self.latency.append(rx_ns - sent[answered % modulo])
-                if rx_ns > t0 + (answered + 1) * period_ns:  # after its deadline, tick j+1
+                sent_ns = sent[answered % modulo]
+                self.latency.add(rx_ns - sent_ns)
+                # after its deadline, tick j+1, or (when the emulator published sample j late)
+                # more than a period after the sample: the controller's lateness, not ours
+                if rx_ns > max(t0 + (answered + 1) * period_ns, sent_ns + period_ns):
                     self.counts["late"] += 1
                 if answered > newest or newest_cmd is None:
                     newest, newest_cmd = answered, cmd
@@ -514,7 +614,10 @@ class EmulatorNode:
             if spin_ns:
                 while clock.now_ns() < due:
                     pass
-            self.lateness.append(clock.now_ns() - due)
+            late = clock.now_ns() - due
+            self.lateness.add(late if late > 0 else 0)
+            if late > period_ns:
+                self.tick_misses += 1
             if self.wire.active:
                 self._flush_delayed()
             t_prev = (k - 1) * dt
@@ -525,8 +628,11 @@ class EmulatorNode:
             if k == n:
                 break
             # the command for k..k+1: the newest valid one (zero-order hold otherwise)
-            if newest != k - 1:
-                self.counts["misses"] += 1  # sample k-1 not answered by its deadline
+            if newest != k - 1:  # sample k-1 not answered by its deadline: whose fault?
+                if sent[(k - 1) % modulo] > t0 + (k - 1) * period_ns + period_ns // 2:
+                    self.counts["emulator_misses"] += 1  # we published it late
+                else:
+                    self.counts["misses"] += 1
             if newest_cmd is not None and newest > applied:
                 u = self._apply(newest_cmd)
                 applied = newest
@@ -561,8 +667,7 @@ class EmulatorNode:
 
     def _result(self, exit_reason: str, n_done: int) -> EmulatorResult:
         wall = (self.clock.now_ns() - self.wall0) * 1e-9
-        cols = self.plant.trace_names
-        arr = np.array(self.trace, dtype=np.float64).reshape(-1, len(cols))
+        self.rec.flush()
         injected = dict(self.plant_faults.injected)
         for i, v in self.wire.injected.items():
             injected[i] = injected.get(i, 0) + v
@@ -587,9 +692,13 @@ class EmulatorNode:
             deadline_misses=c["misses"], output_disabled_cycles=c["disabled"],
             voltage_saturated_cycles=c["saturated"], safe_state=safe, rx_counters=self.rx,
             e2e=e2e, latency_ns=self.latency, tick_lateness_ns=self.lateness,
-            trace={k: arr[:, i].copy() for i, k in enumerate(cols)}, timing=timing,
+            trace=self.rec.trace() if isinstance(self.rec, MemoryRecorder) else {},
+            timing=timing, tick_misses=self.tick_misses, link=_link_stats(self.link),
+            interrupted_by=self.interrupted_by, reoffers=c["reoffers"],
+            realtime_would_miss=c["would_miss"], emulator_misses=c["emulator_misses"],
             faults_injected=injected, estimates_series=self._series(), events=self.events,
-            cpu_s=time.process_time() - self.cpu0, frames=self.frames,
+            cpu_s=time.process_time() - self.cpu0,
+            frames=self.rec.frames if isinstance(self.rec, MemoryRecorder) else [],
         )
 
     def _series(self) -> dict[str, list[float]]:
@@ -616,6 +725,11 @@ class EmulatorNode:
         for name in rows[0][1]:
             out[name] = [v[name] for _, v in rows]
         return out
+
+
+def _link_stats(link: Any) -> dict[str, int]:
+    stats = getattr(link, "stats", None)
+    return dict(stats()) if callable(stats) else {}
 
 
 def _progress(total: int, enabled: bool) -> Any:

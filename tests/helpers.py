@@ -19,7 +19,7 @@ def virtual_bus(channel: str) -> can.BusABC:
 
 def run_nodes(scenario: str | Scenario, overrides: list[str], channel: str,
               intruder: Callable[[str], None] | None = None,
-              bus: Callable[[str], can.BusABC] = virtual_bus,
+              bus: Callable[[str], Any] = virtual_bus,
               nodes: dict[str, Any] | None = None) -> tuple[Scenario, Any, Any]:
     """Emulator in this thread, controller in another, ``intruder(channel)`` in a third, each
     on its own ``bus(channel)``; returns (scenario, emulator result, controller result).
@@ -46,6 +46,6 @@ def run_nodes(scenario: str | Scenario, overrides: list[str], channel: str,
         if it is not None:
             it.join(timeout=30)
     finally:
-        eb.shutdown()
-        cb.shutdown()
+        for b in (eb, cb):
+            b.close() if hasattr(b, "close") else b.shutdown()
     return sc, e, out["c"]

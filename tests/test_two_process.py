@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drive_hil.host import netns
@@ -85,7 +86,8 @@ def test_emulator_alone_reaches_safe_state_and_exits_nonzero(tmp_path: Path) -> 
 
 @needs_netns
 def test_killed_controller_leads_to_safe_state_and_a_clear_failure(tmp_path: Path) -> None:
-    """kill -9 of the controller mid-run: the watchdog latches the safe state, run exits 1."""
+    """kill -9 of the controller mid-run: after run.peer_timeout_s of silence the emulator
+    latches PEER_LOST, run exits 1, and the frames and trace up to then are kept."""
     script = (
         "import os, signal, subprocess, sys, time, threading\n"
         "from drive_hil import runner\n"
@@ -98,7 +100,7 @@ def test_killed_controller_leads_to_safe_state_and_a_clear_failure(tmp_path: Pat
         "subprocess.Popen = popen\n"
         "from drive_hil.cli import main\n"
         f"sys.exit(main(['run', 'scenarios/pmsm_seed.toml', '--out', {str(tmp_path)!r},\n"
-        "    '--no-plots', '--set', 'run.duration_s=30', '--set', 'run.command_timeout_s=0.05']))\n"
+        "    '--no-plots', '--set', 'run.duration_s=30', '--set', 'run.peer_timeout_s=0.5']))\n"
     )
     r = _in_netns(sys.executable, "-c", script, timeout=200)
     assert r.returncode == 1, r.stdout + r.stderr
@@ -106,8 +108,12 @@ def test_killed_controller_leads_to_safe_state_and_a_clear_failure(tmp_path: Pat
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rep["passed"] is False
     assert rep["safe_state"]["entered"] is True
-    assert "no valid command" in rep["safe_state"]["reason"]
+    assert rep["safe_state"]["fault"] == "PEER_LOST", rep["safe_state"]
+    assert "silent for 0.5 s" in rep["safe_state"]["reason"]
     assert 0 < rep["sim_time_s"] < 30
+    with np.load(tmp_path / "trace.npz") as z:  # the records up to the end
+        assert z["t"].size == rep["cycles"] > 0
+    assert rep["frames"]["tx"] > 0 and (tmp_path / "frames.blf").stat().st_size > 0
 
 
 @needs_netns

@@ -18,6 +18,7 @@ import can
 from drive_hil.config import Scenario
 from drive_hil.errors import ConfigError
 from drive_hil.motors.base import MotorKind, table_of
+from drive_hil.wire.frames import FrameLink
 
 if TYPE_CHECKING:
     from controller.node import ControllerNode
@@ -67,14 +68,18 @@ def get(name: str) -> MotorKind:
         raise ConfigError(f"unknown motor kind {name!r}; known: {', '.join(_KINDS)}") from None
 
 
-def emulator_node(sc: Scenario, bus: can.BusABC, **kwargs: Any) -> EmulatorNode:
+def emulator_node(sc: Scenario, bus: can.BusABC | FrameLink, plant: Any = None,
+                  **kwargs: Any) -> EmulatorNode:
     """The emulator node of ``sc`` on ``bus``, with its motor kind's plant adapter."""
     from emulator.node import EmulatorNode
 
-    return EmulatorNode(sc, bus, plant=get(sc.motor.kind).plant(sc), **kwargs)
+    if plant is None:
+        plant = get(sc.motor.kind).plant(sc)
+    return EmulatorNode(sc, bus, plant=plant, **kwargs)
 
 
-def controller_node(sc: Scenario, bus: can.BusABC, **kwargs: Any) -> ControllerNode:
+def controller_node(sc: Scenario, bus: can.BusABC | FrameLink,
+                    **kwargs: Any) -> ControllerNode:
     """drive-hil's controller node of ``sc`` on ``bus``, with its motor kind's control stage."""
     from controller.node import ControllerNode
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import ipaddress
 import socket
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,13 +22,17 @@ from typing import Any
 import can
 
 from drive_hil.errors import BusSpecError, LeakRefused
-from drive_hil.wire.frames import receive_filters
+from drive_hil.wire.frames import BusLink, FrameLink, receive_filters
+from drive_hil.wire.mcast import DEFAULT_PORT as DEFAULT_MULTICAST_PORT
+from drive_hil.wire.mcast import McastLink
+from drive_hil.wire.socketcan import SocketcanLink
 
 __all__ = [
     "DEFAULT_MULTICAST_GROUP",
     "BusSpec",
     "check_multicast_confined",
     "open_bus",
+    "open_link",
     "parse_spec",
     "receive_filters",
     "resolve_auto",
@@ -207,3 +212,62 @@ def open_bus(spec: str | BusSpec, *, lan: bool = False, **extra: Any) -> can.Bus
         return can.Bus(interface=bs.interface, channel=bs.channel, **kwargs)
     except (can.CanError, OSError, ImportError, TypeError, ValueError) as exc:
         raise BusSpecError(f"cannot open bus {bs}: {exc}") from exc
+
+
+#: bus-spec options drive-hil's own frame links take (the others are python-can's)
+LINK_OPTIONS = ("link", "fd", "port", "port_per_axis", "hop_limit")
+
+
+def open_link(spec: str | BusSpec, *, lan: bool = False, axis: int = 0,
+              receive_ids: Iterable[int] | None = None, fd: bool = False) -> FrameLink:
+    """The frame link a spec names, its receive filters set before the first frame.
+
+    ``socketcan`` and ``udp_multicast`` get drive-hil's lean links (raw AF_CAN; multicast
+    datagrams in python-can's format, axis n on ``port + n``); any other interface, or the
+    option ``link=python-can``, goes through python-can's bus (:class:`BusLink`).
+    """
+    bs = spec if isinstance(spec, BusSpec) else parse_spec(spec)
+    opts = dict(bs.options)
+    kind = opts.pop("link", "lean")
+    if kind not in ("lean", "python-can"):
+        raise BusSpecError(f"bus option link={kind!r}: expected lean or python-can")
+    fd = bool(opts.pop("fd", fd))
+    per_axis = bool(opts.pop("port_per_axis", True))
+    port = opts.pop("port", None)
+    if bs.is_multicast:
+        if not lan:
+            check_multicast_confined(bs.channel)
+        base = DEFAULT_MULTICAST_PORT if port is None else port
+        if not isinstance(base, int) or not 0 < base + axis < 65536:
+            raise BusSpecError(f"bus option port={port!r}: expected a UDP port number")
+        port = base + axis if per_axis else base
+    elif port is not None:
+        opts["port"] = port
+    link: FrameLink
+    if kind == "lean" and bs.interface in ("socketcan", "udp_multicast"):
+        unknown = sorted(set(opts) - {"hop_limit"})
+        if unknown:
+            raise BusSpecError(f"unknown bus option {', '.join(unknown)} for {bs.interface} "
+                               f"(drive-hil's link takes {', '.join(LINK_OPTIONS)}; "
+                               "link=python-can passes options to python-can)")
+        if bs.interface == "socketcan":
+            if not socketcan_up(bs.channel):
+                raise BusSpecError(f"socketcan interface {bs.channel} is not available or not "
+                                   "up on this kernel (see `drive-hil vcan up`, or use --bus "
+                                   "auto / udp_multicast)")
+            link = SocketcanLink(bs.channel, fd=fd)
+        else:
+            link = McastLink(bs.channel, port, int(opts.get("hop_limit", 1)), fd=fd)
+    else:
+        if bs.is_multicast:
+            opts["port"] = port
+        if fd:
+            opts["fd"] = True
+        filters = receive_filters(receive_ids) if receive_ids is not None else None
+        extra = {"can_filters": filters} if filters is not None else {}
+        link = BusLink(open_bus(BusSpec(bs.interface, bs.channel, opts), lan=lan, **extra),
+                       fd=fd)
+        return link
+    if receive_ids is not None:
+        link.set_filters(receive_ids)
+    return link

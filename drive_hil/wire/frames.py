@@ -7,13 +7,16 @@ python-can bus (``can.BusABC``: configuration, every interface, logging stay pyt
 
 from __future__ import annotations
 
+import socket
+import struct
+import time
 from collections.abc import Iterable
-from typing import Protocol
+from typing import Any, Protocol
 
 import can
 
 __all__ = ["FLAG_ERROR", "FLAG_EXTENDED", "FLAG_FD", "FLAG_REMOTE", "BusLink", "Frame",
-           "FrameLink", "as_link", "frame_of"]
+           "FrameLink", "SentFrames", "as_link", "frame_of"]
 
 #: (timestamp [s], CAN ID, payload, flags)
 Frame = tuple[float, int, bytes, int]
@@ -39,6 +42,12 @@ class FrameLink(Protocol):
         """Receive only these standard IDs (where the transport can)."""
         ...
 
+    def stats(self) -> dict[str, int]:
+        """What the link dropped that was not a frame (garbage datagrams, undecodable)."""
+        ...
+
+    def close(self) -> None: ...
+
 
 def receive_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilter]:
     """python-can filters passing exactly these standard IDs."""
@@ -47,20 +56,55 @@ def receive_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilter
 
 
 class BusLink:
-    """A :class:`FrameLink` over any python-can bus."""
+    """A :class:`FrameLink` over any python-can bus. What the interface cannot decode (its
+    ``recv`` raises, e.g. udp_multicast on a datagram that is not msgpack) is counted in
+    ``bad_frames`` and skipped, never fatal."""
 
-    def __init__(self, bus: can.BusABC) -> None:
+    def __init__(self, bus: can.BusABC, fd: bool = False) -> None:
         self.bus = bus
+        self.fd = fd
+        self.bad_frames = 0
 
     def send(self, can_id: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        fd = self.fd and len(data) > 8
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
+                                  is_fd=fd, bitrate_switch=fd))
 
     def recv(self, timeout: float | None) -> Frame | None:
-        msg = self.bus.recv(timeout=timeout)
-        return None if msg is None else frame_of(msg)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                msg = self.bus.recv(timeout=timeout)
+            except can.CanOperationError:
+                self.bad_frames += 1
+                if deadline is not None:
+                    timeout = max(0.0, deadline - time.monotonic())
+                continue
+            return None if msg is None else frame_of(msg)
 
     def set_filters(self, frame_ids: Iterable[int]) -> None:
         self.bus.set_filters(receive_filters(frame_ids))
+
+    def stats(self) -> dict[str, int]:
+        return {"bad_frames": self.bad_frames}
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+#: the kernel's receive timestamp of a datagram or CAN frame (wall clock, ns resolution)
+SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@ll")
+ANCILLARY_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
+def kernel_timestamp(ancillary: list[tuple[int, int, bytes]]) -> float:
+    """The SO_TIMESTAMPNS stamp among a recvmsg's ancillary data, else the time now."""
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+            sec, ns = _TIMESPEC.unpack_from(payload)
+            return float(sec + ns * 1e-9)
+    return time.time()
 
 
 def frame_of(msg: can.Message) -> Frame:
@@ -74,3 +118,33 @@ def frame_of(msg: can.Message) -> Frame:
 def as_link(bus: can.BusABC | FrameLink) -> FrameLink:
     """A python-can bus wrapped in a :class:`BusLink`; a frame link as it is."""
     return BusLink(bus) if isinstance(bus, can.BusABC) else bus
+
+
+class SentFrames:
+    """The last frames a node sent, to tell its own frames looped back (udp_multicast echoes
+    every datagram to every local member) from frames with its IDs that another node sent: a
+    second emulator or controller on the same axis."""
+
+    __slots__ = ("_counts", "_order")
+
+    def __init__(self, size: int = 512) -> None:
+        from collections import deque
+
+        self._order: Any = deque(maxlen=size)
+        self._counts: dict[tuple[int, bytes], int] = {}
+
+    def add(self, can_id: int, data: bytes) -> None:
+        order, counts = self._order, self._counts
+        if len(order) == order.maxlen:
+            old = order[0]
+            n = counts[old] - 1
+            if n:
+                counts[old] = n
+            else:
+                del counts[old]
+        key = (can_id, data)
+        order.append(key)
+        counts[key] = counts.get(key, 0) + 1
+
+    def sent(self, can_id: int, data: bytes) -> bool:
+        return (can_id, data) in self._counts

@@ -1,7 +1,9 @@
-"""Transport contract, written once and run on every bus: ``pytest tests/transport --bus SPEC``.
+"""Transport contract, written once and run on every bus and every frame path:
+``pytest tests/transport --bus SPEC``.
 
-Default ``virtual``; tests/test_two_process.py runs this file on udp_multicast inside a
-private namespace, and .ci/run runs it on socketcan:vcan0 inside the VM.
+Default ``virtual`` (python-can's bus); tests/test_two_process.py runs this file on
+udp_multicast inside a private namespace, and the VM test on socketcan:vcan0; there each test
+runs on drive-hil's lean link and on python-can's bus (``link=python-can``).
 """
 
 from __future__ import annotations
@@ -13,86 +15,101 @@ from typing import Any
 import can
 import pytest
 
-from drive_hil.wire.bus import open_bus
+from drive_hil.wire.bus import open_bus, open_link
+from drive_hil.wire.frames import Frame, FrameLink
 from drive_hil.wire.protocol import Protocol
 
 from ..helpers import run_nodes
 
+LEAN = ("socketcan", "udp_multicast")
+
+
+@pytest.fixture(params=["lean", "python-can"])
+def link_spec(request: pytest.FixtureRequest, bus_spec: str) -> str:
+    """The bus spec with each frame-path implementation it has: drive-hil's lean link (raw
+    AF_CAN, raw multicast) and python-can's bus through BusABC."""
+    interface = bus_spec.partition(":")[0]
+    if request.param == "lean":
+        if interface not in LEAN:
+            pytest.skip(f"{interface} has no lean link: python-can's bus is its frame path")
+        return bus_spec
+    return f"{bus_spec},link=python-can"
+
 
 @pytest.fixture
-def pair(bus_spec: str) -> Iterator[tuple[can.BusABC, can.BusABC]]:
-    a = open_bus(bus_spec)
-    b = open_bus(bus_spec)
+def pair(link_spec: str) -> Iterator[tuple[FrameLink, FrameLink]]:
+    a = open_link(link_spec)
+    b = open_link(link_spec)
     _drain(a)
     _drain(b)
     try:
         yield a, b
     finally:
-        a.shutdown()
-        b.shutdown()
+        a.close()
+        b.close()
 
 
-def _drain(bus: can.BusABC) -> None:
-    while bus.recv(timeout=0.01) is not None:
+def _drain(link: FrameLink) -> None:
+    while link.recv(0.01) is not None:
         pass
 
 
-def _recv_from(bus: can.BusABC, ids: set[int], timeout: float = 2.0) -> can.Message | None:
-    """Next frame with one of ``ids`` (udp_multicast also loops back a bus's own frames)."""
+def _recv_from(link: FrameLink, ids: set[int], timeout: float = 2.0) -> Frame | None:
+    """Next frame with one of ``ids`` (udp_multicast also loops back a link's own frames)."""
     end = time.monotonic() + timeout
     while (left := end - time.monotonic()) > 0:
-        msg = bus.recv(timeout=left)
-        if msg is not None and msg.arbitration_id in ids:
-            return msg
+        frame = link.recv(left)
+        if frame is not None and frame[1] in ids:
+            return frame
     return None
 
 
 @pytest.mark.parametrize("axis", [0, 7])
-def test_every_message_crosses_the_bus_intact(pair: tuple[can.BusABC, can.BusABC],
+def test_every_message_crosses_the_bus_intact(pair: tuple[FrameLink, FrameLink],
                                               axis: int) -> None:
     a, b = pair
     proto = Protocol(axis)
     for codec in proto.codecs.values():
         values = [codec.limits[n][1] for n in codec.payload_signals]
         data = codec.pack(7, *values)
-        a.send(can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False))
+        a.send(codec.frame_id, bytes(data))
         got = _recv_from(b, {codec.frame_id})
         assert got is not None, f"{codec.name} did not arrive"
-        assert bytes(got.data) == bytes(data)
-        status, decoded = codec.check(got.data)
+        assert got[2] == bytes(data) and got[3] == 0
+        assert abs(got[0] - time.time()) < 5.0  # a wall-clock timestamp
+        status, decoded = codec.check(got[2])
         assert status == "ok" and decoded is not None
 
 
-def test_a_burst_keeps_its_order(pair: tuple[can.BusABC, can.BusABC]) -> None:
+def test_a_burst_keeps_its_order(pair: tuple[FrameLink, FrameLink]) -> None:
     a, b = pair
     codec = Protocol(0).encoder
     for k in range(200):
-        a.send(can.Message(arbitration_id=codec.frame_id, data=codec.pack(k % 15, k, 0.0, 0.0, 0),
-                           is_extended_id=False))
+        a.send(codec.frame_id, bytes(codec.pack(k % 15, k, 0.0, 0.0, 0)))
     seqs = []
     while len(seqs) < 200:
         m = _recv_from(b, {codec.frame_id})
         assert m is not None, f"only {len(seqs)} of 200 frames arrived"
-        seqs.append(int(codec.unpack(m.data)[2]))
+        seqs.append(int(codec.unpack(m[2])[2]))
     assert seqs == list(range(200))
 
 
-def test_receive_timeout_is_bounded(pair: tuple[can.BusABC, can.BusABC]) -> None:
+def test_receive_timeout_is_bounded(pair: tuple[FrameLink, FrameLink]) -> None:
     _, b = pair
     t0 = time.monotonic()
     assert _recv_from(b, {0x7FF}, timeout=0.2) is None
     assert time.monotonic() - t0 < 2.0
 
 
-def _run_nodes(bus_spec: str, overrides: list[str],
+def _run_nodes(link_spec: str, overrides: list[str],
                intruder: Any = None) -> tuple[Any, Any]:
-    _, e, c = run_nodes("pmsm_seed", overrides, bus_spec, intruder,
-                        bus=lambda spec: open_bus(spec))
+    _, e, c = run_nodes("pmsm_seed", overrides, link_spec, intruder,
+                        bus=lambda spec: open_link(spec))
     return e, c
 
 
-def test_lockstep_nodes_run_over_this_bus(bus_spec: str) -> None:
-    e, c = _run_nodes(bus_spec, ["run.duration_s=0.05"])
+def test_lockstep_nodes_run_over_this_bus(link_spec: str) -> None:
+    e, c = _run_nodes(link_spec, ["run.duration_s=0.05"])
     assert e.exit_reason == "finished" and c is not None and c.exit_reason == "finished"
     assert e.cycles == 500 and e.commands_used == 500 and e.commands_lost == 0
     assert c.samples >= 500
@@ -103,7 +120,8 @@ def _intruder(frames: list[tuple[int, bytes]], rounds: int = 5) -> Callable[[str
     """A third node that sends ``frames`` (ID, payload) ``rounds`` times, 5 ms apart."""
 
     def send(spec: str) -> None:
-        bus = open_bus(spec)
+        # python-can's own bus: a foreign node, whatever frame path the nodes use
+        bus = open_bus(spec.replace(",link=python-can", ""))
         try:
             time.sleep(0.05)
             for _ in range(rounds):
@@ -123,11 +141,11 @@ def _bad_crc_command() -> tuple[int, bytes]:
     return cmd.frame_id, bytes(bad)
 
 
-def test_bad_frames_are_counted_and_the_run_goes_on(bus_spec: str) -> None:
+def test_bad_frames_are_counted_and_the_run_goes_on(link_spec: str) -> None:
     cmd = Protocol(0).command
     injected = {"unknown_id": 5, "wrong_length": 5, "wrong_crc": 5}
     intruder = _intruder([(0x555, b"\x01" * 8), (cmd.frame_id, b"\x00" * 5), _bad_crc_command()])
-    e, c = _run_nodes(bus_spec, ["run.duration_s=0.2"], intruder)
+    e, c = _run_nodes(link_spec, ["run.duration_s=0.2"], intruder)
     assert e.exit_reason == "finished" and e.commands_lost == 0
     for reason, n in injected.items():
         assert getattr(e.rx_counters, reason) == n, reason
@@ -135,13 +153,14 @@ def test_bad_frames_are_counted_and_the_run_goes_on(bus_spec: str) -> None:
     assert c is not None and c.rx_rejected["unknown_id"] == injected["unknown_id"]
 
 
-def test_receive_filters_keep_other_frames_out_of_the_nodes(bus_spec: str) -> None:
+def test_receive_filters_keep_other_frames_out_of_the_nodes(link_spec: str) -> None:
     """run.receive_filters: other axes' and unknown frames never reach the nodes (on
     socketcan the kernel drops them); frames on the node's own IDs still arrive and count."""
     other_axis = Protocol(3)
     intruder = _intruder([(0x555, b"\x01" * 8), (other_axis.command.frame_id, bytes(8)),
                           (other_axis.encoder.frame_id, bytes(8)), _bad_crc_command()])
-    e, c = _run_nodes(bus_spec, ["run.duration_s=0.2", "run.receive_filters=true"], intruder)
+    e, c = _run_nodes(link_spec, ["run.duration_s=0.2", "run.receive_filters=true"],
+                      intruder)
     assert e.exit_reason == "finished" and e.commands_lost == 0
     assert e.rx_counters.unknown_id == 0 and e.rx_counters.other_axis == 0
     assert e.rx_counters.wrong_crc == 5  # its own ID: still seen, still counted

@@ -1,0 +1,228 @@
+"""What a run records, streamed to disk as it goes, in bounded memory.
+
+The emulator appends every frame it sends or receives and one plant-trace row per control
+period to two spool files (``frames.spool``, ``trace.spool``), in blocks: whatever ends the
+run (its end, a signal, a kill, a crash of the peer), the spools hold everything up to the
+last block written. :func:`finalize` turns them into the run's log (python-can's writer for
+the extension: BLF, ASC, MF4, ...) and ``trace.npz``, chunk by chunk, and removes them.
+
+Spool formats (little endian): a frame is ``<d I B B 64s``: timestamp [s], CAN ID, payload
+length, flags (bit 0: received, bit 1: FD), payload; the trace spool starts with a line of
+column names and holds float64 rows.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import struct
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from drive_hil.errors import HilError
+
+FRAMES_SPOOL = "frames.spool"
+TRACE_SPOOL = "trace.spool"
+TRACE_NPZ = "trace.npz"
+_FRAME = struct.Struct("<dIBB64s")
+FRAME_DTYPE = np.dtype([("ts", "<f8"), ("id", "<u4"), ("len", "u1"), ("flags", "u1"),
+                        ("data", "V64")])
+assert FRAME_DTYPE.itemsize == _FRAME.size
+RX, FD = 1, 2
+
+
+class RecordError(HilError):
+    """A record could not be written (a full disk, a missing folder): one clear line."""
+
+
+def _io_error(path: Path, exc: OSError) -> RecordError:
+    return RecordError(f"cannot write {path}: {exc.strerror or exc}")
+
+
+class MemoryRecorder:
+    """Frames and trace rows kept in lists: for in-process runs and tests."""
+
+    def __init__(self, trace_names: tuple[str, ...]) -> None:
+        self.trace_names = trace_names
+        self.frames: list[tuple[float, int, bytes, bool]] = []
+        self.rows: list[tuple[float, ...]] = []
+
+    def frame(self, ts: float, can_id: int, data: bytes, is_rx: bool) -> None:
+        self.frames.append((ts, can_id, data, is_rx))
+
+    def row(self, values: tuple[float, ...]) -> None:
+        self.rows.append(values)
+
+    def trace(self) -> dict[str, np.ndarray]:
+        arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(self.trace_names))
+        return {k: arr[:, i].copy() for i, k in enumerate(self.trace_names)}
+
+    def flush(self) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+class StreamRecorder:
+    """Frames and trace rows appended to the spool files of ``out`` in blocks of
+    ``block`` records: memory stays constant whatever the run's length."""
+
+    def __init__(self, out: Path, trace_names: tuple[str, ...], block: int = 512) -> None:
+        self.out = out
+        self.trace_names = trace_names
+        self.block = block
+        self._frames = bytearray()
+        self._rows: list[float] = []
+        self._n_frames = self._n_rows = 0
+        self.frame_count = 0
+        self.row_count = 0
+        self.frames_path = out / FRAMES_SPOOL
+        self.trace_path = out / TRACE_SPOOL
+        try:
+            self._ff = open(self.frames_path, "wb", buffering=0)  # noqa: SIM115 (kept open)
+            self._tf = open(self.trace_path, "wb", buffering=0)  # noqa: SIM115
+            self._tf.write((",".join(trace_names) + "\n").encode())
+        except OSError as exc:
+            raise _io_error(out, exc) from exc
+
+    def frame(self, ts: float, can_id: int, data: bytes, is_rx: bool) -> None:
+        self._frames += _FRAME.pack(ts, can_id, len(data), RX if is_rx else 0, data)
+        self._n_frames += 1
+        if self._n_frames >= self.block:
+            self._flush_frames()
+
+    def row(self, values: tuple[float, ...]) -> None:
+        self._rows.extend(values)
+        self._n_rows += 1
+        if self._n_rows >= self.block:
+            self._flush_rows()
+
+    def _flush_frames(self) -> None:
+        try:
+            self._ff.write(self._frames)
+        except OSError as exc:
+            raise _io_error(self.frames_path, exc) from exc
+        self.frame_count += self._n_frames
+        self._frames.clear()
+        self._n_frames = 0
+
+    def _flush_rows(self) -> None:
+        try:
+            self._tf.write(np.asarray(self._rows, dtype="<f8").tobytes())
+        except OSError as exc:
+            raise _io_error(self.trace_path, exc) from exc
+        self.row_count += self._n_rows
+        self._rows.clear()
+        self._n_rows = 0
+
+    def flush(self) -> None:
+        if self._n_frames:
+            self._flush_frames()
+        if self._n_rows:
+            self._flush_rows()
+
+    def close(self) -> None:
+        try:
+            self.flush()
+        finally:
+            self._ff.close()
+            self._tf.close()
+
+
+def has_spools(out: Path) -> bool:
+    return (out / FRAMES_SPOOL).exists() or (out / TRACE_SPOOL).exists()
+
+
+def read_trace_spool(path: Path) -> dict[str, np.ndarray]:
+    """The trace spool's columns (a partly written last row is dropped)."""
+    with open(path, "rb") as f:
+        names = f.readline().decode().strip().split(",")
+        raw = f.read()
+    n = len(names)
+    usable = len(raw) // (8 * n) * 8 * n
+    arr = np.frombuffer(raw[:usable], dtype="<f8").reshape(-1, n)
+    return {k: arr[:, i].copy() for i, k in enumerate(names)}
+
+
+def write_log(frames: Any, path: Path, channel: int | str = 1) -> int:
+    """Write recorded frames (an array of :data:`FRAME_DTYPE` or (ts, id, data, is_rx)
+    tuples) with python-can's writer for the extension, sorted by time."""
+    if isinstance(frames, np.ndarray):
+        rows = frames[np.argsort(frames["ts"], kind="stable")]
+        it = ((float(r["ts"]), int(r["id"]), bytes(r["data"])[: int(r["len"])],
+               bool(r["flags"] & RX), bool(r["flags"] & FD)) for r in rows)
+    else:
+        it = ((ts, fid, data, is_rx, len(data) > 8)
+              for ts, fid, data, is_rx in sorted(frames, key=lambda f: f[0]))
+    n = 0
+    try:
+        with can.Logger(str(path)) as logger:
+            for ts, fid, data, is_rx, fd in it:
+                logger.on_message_received(can.Message(
+                    timestamp=ts, arbitration_id=fid, data=data, is_extended_id=False,
+                    is_rx=is_rx, channel=channel, is_fd=fd, bitrate_switch=fd))
+                n += 1
+    except OSError as exc:
+        raise _io_error(path, exc) from exc
+    return n
+
+
+def finalize(out: Path, log_file: str, channel: int | str = 1, chunk: int = 1 << 16) -> int:
+    """Turn the spools of ``out`` into ``log_file`` and ``trace.npz`` and remove them; returns
+    the frames written. Chunks of ``chunk`` frames are sorted by time with a carry of the last
+    second, so memory stays bounded and frames a node recorded slightly out of order (kernel
+    receive timestamps) still come out in order."""
+    n = 0
+    fpath = out / FRAMES_SPOOL
+    if fpath.exists():
+        size = fpath.stat().st_size // FRAME_DTYPE.itemsize
+        spool = np.memmap(fpath, dtype=FRAME_DTYPE, mode="r", shape=(size,)) if size else None
+        try:
+            with can.Logger(str(out / log_file)) as logger:
+                carry = np.empty(0, dtype=FRAME_DTYPE)
+                for start in range(0, size, chunk):
+                    assert spool is not None
+                    block = np.concatenate([carry, np.array(spool[start:start + chunk])])
+                    block = block[np.argsort(block["ts"], kind="stable")]
+                    last = start + chunk >= size
+                    cut = len(block) if last else int(np.searchsorted(
+                        block["ts"], block["ts"][-1] - 1.0, side="right"))
+                    n += _log_rows(logger, block[:cut], channel)
+                    carry = block[cut:]
+                n += _log_rows(logger, carry, channel)
+        except OSError as exc:
+            raise _io_error(out / log_file, exc) from exc
+        finally:
+            del spool
+        fpath.unlink()
+    tpath = out / TRACE_SPOOL
+    if tpath.exists():
+        trace = read_trace_spool(tpath)
+        try:
+            np.savez_compressed(out / TRACE_NPZ, **trace)  # type: ignore[arg-type]
+        except OSError as exc:
+            raise _io_error(out / TRACE_NPZ, exc) from exc
+        tpath.unlink()
+    return n
+
+
+def _log_rows(logger: Any, rows: np.ndarray, channel: int | str) -> int:
+    for r in rows:
+        n = int(r["len"])
+        fd = bool(r["flags"] & FD) or n > 8
+        logger.on_message_received(can.Message(
+            timestamp=float(r["ts"]), arbitration_id=int(r["id"]), data=bytes(r["data"])[:n],
+            is_extended_id=False, is_rx=bool(r["flags"] & RX), channel=channel, is_fd=fd,
+            bitrate_switch=fd))
+    return len(rows)
+
+
+def remove_outputs(out: Path, names: tuple[str, ...]) -> None:
+    """Files of an earlier run in ``out`` go before a new run writes its own."""
+    for name in names:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(out / name)

@@ -1,0 +1,154 @@
+"""A lean frame link on UDP multicast, wire-compatible with python-can's ``udp_multicast``.
+
+Each frame is one datagram holding python-can's msgpack map (``can.interfaces.udp_multicast``
+packs the same eleven keys), so ``python -m can.logger -i udp_multicast``, ``can.viewer`` and
+``cantools monitor`` on the same group and port see every frame, and a python-can peer can
+talk to a drive-hil node. What differs is the path: one ``sendto`` of bytes built from
+precomputed pieces, one ``recvmsg`` with the kernel's timestamp, no :class:`can.Message`.
+
+A datagram of any content is counted and dropped, never fatal: not msgpack, not a map, a map
+without the keys, an ID or payload of the wrong type or size (``bad_datagrams``). Axis n uses
+port ``port + n`` unless ``port_per_axis`` is off, so that each node receives its own axis's
+frames only (python-can peers of axis n open the group with ``port=43113 + n``).
+"""
+
+from __future__ import annotations
+
+import errno
+import select
+import socket
+import struct
+import time
+from collections.abc import Iterable
+from typing import Any
+
+import msgpack
+
+from drive_hil.errors import BusSpecError
+from drive_hil.wire.frames import (
+    ANCILLARY_SIZE,
+    FLAG_ERROR,
+    FLAG_EXTENDED,
+    FLAG_FD,
+    FLAG_REMOTE,
+    SO_TIMESTAMPNS,
+    Frame,
+    kernel_timestamp,
+)
+
+DEFAULT_PORT = 43113  # python-can's udp_multicast default
+
+
+def _key(name: str) -> bytes:
+    return msgpack.packb(name, use_bin_type=True)
+
+
+# python-can's pack_message, key by key, with the constant parts precomputed
+_HEAD = b"\x8b" + _key("timestamp") + b"\xcb"
+_ID = _key("arbitration_id")
+_FLAGS_STD = (_key("is_extended_id") + b"\xc2" + _key("is_remote_frame") + b"\xc2"
+              + _key("is_error_frame") + b"\xc2" + _key("channel") + b"\xc0" + _key("dlc"))
+_DATA = _key("data") + b"\xc4"
+_TAIL_CLASSIC = (_key("is_fd") + b"\xc2" + _key("bitrate_switch") + b"\xc2"
+                 + _key("error_state_indicator") + b"\xc2")
+_TAIL_FD = (_key("is_fd") + b"\xc3" + _key("bitrate_switch") + b"\xc3"
+            + _key("error_state_indicator") + b"\xc2")
+_DOUBLE = struct.Struct(">d")
+
+
+def pack_frame(can_id: int, data: bytes, timestamp: float, fd: bool = False) -> bytes:
+    """The datagram python-can's ``pack_message`` makes for this standard-ID frame."""
+    n = len(data)
+    return b"".join((_HEAD, _DOUBLE.pack(timestamp), _ID, msgpack.packb(can_id), _FLAGS_STD,
+                     msgpack.packb(n), _DATA, bytes((n,)), data,
+                     _TAIL_FD if fd else _TAIL_CLASSIC))
+
+
+def unpack_frame(datagram: bytes, timestamp: float) -> Frame | None:
+    """A frame from a python-can datagram, or None for anything that is not one."""
+    try:
+        d = msgpack.unpackb(datagram, raw=False)
+    except Exception:  # msgpack raises several types for garbage
+        return None
+    if not isinstance(d, dict):
+        return None
+    can_id, data = d.get("arbitration_id"), d.get("data")
+    if type(can_id) is not int or not isinstance(data, bytes | bytearray):
+        return None
+    ext, fd = d.get("is_extended_id"), d.get("is_fd", False)
+    if not isinstance(ext, bool) or not isinstance(fd, bool):
+        return None
+    if not 0 <= can_id < (1 << (29 if ext else 11)) or len(data) > (64 if fd else 8):
+        return None
+    flags = ((FLAG_EXTENDED if ext else 0) | (FLAG_FD if fd else 0)
+             | (FLAG_REMOTE if d.get("is_remote_frame") is True else 0)
+             | (FLAG_ERROR if d.get("is_error_frame") is True else 0))
+    return timestamp, can_id, bytes(data), flags
+
+
+class McastLink:
+    """A frame link on one multicast group and port (IPv4)."""
+
+    def __init__(self, group: str, port: int = DEFAULT_PORT, hop_limit: int = 1,
+                 fd: bool = False) -> None:
+        self.group, self.port, self.fd = group, port, fd
+        self.bad_datagrams = 0
+        self._ids: frozenset[int] | None = None
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL,
+                            struct.pack("@I", hop_limit))
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            sock.bind(("", port))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                            socket.inet_aton(group) + struct.pack("@I", socket.INADDR_ANY))
+            sock.setblocking(False)
+        except OSError as exc:
+            sock.close()
+            raise BusSpecError(f"cannot open udp_multicast {group} port {port}: {exc}") from exc
+        self.sock = sock
+        self._dest = (group, port)
+        self._rd = (sock,)
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send(self, can_id: int, data: bytes) -> None:
+        self.sock.sendto(pack_frame(can_id, data, time.time(), self.fd and len(data) > 8),
+                         self._dest)
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                datagram, anc, _, _ = self.sock.recvmsg(4096, ANCILLARY_SIZE)
+            except BlockingIOError:
+                # select, not poll: its timeout has microsecond resolution (poll rounds up to
+                # whole milliseconds, which would make a 10 kHz tick a 1 kHz one)
+                wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+                if wait == 0.0 or not select.select(self._rd, (), (), wait)[0]:
+                    return None
+                continue
+            except OSError as exc:
+                if exc.errno == errno.EINTR:
+                    continue
+                raise
+            ts = kernel_timestamp(anc)
+            frame = unpack_frame(datagram, ts)
+            if frame is None:
+                self.bad_datagrams += 1
+            elif self._ids is None or (frame[1] in self._ids and not frame[3] & FLAG_EXTENDED):
+                return frame
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def set_filters(self, frame_ids: Iterable[int]) -> None:
+        self._ids = frozenset(frame_ids)
+
+    def stats(self) -> dict[str, Any]:
+        return {"bad_datagrams": self.bad_datagrams}
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,140 @@
+"""Runs that tests/test_run_core.py starts inside a private network namespace (udp_multicast):
+``python -m tests.netns_runs CASE OUT``; each prints one JSON line of what it saw."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+
+GROUP, PORT = "239.74.163.2", 43113
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def drive_hil(out: Path, *sets: str, duration: float = 0.3,
+              wall_timeout: float = 600.0) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", "drive_hil.cli", "run", "scenarios/pmsm_seed.toml", "--out",
+           str(out), "--no-plots", "--quiet", "--set", f"run.duration_s={duration}",
+           "--wall-timeout", str(wall_timeout)]
+    for s in sets:
+        cmd += ["--set", s]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(p) for p in (task / "children").read_text().split()]
+    return out
+
+
+def node_pid(run: subprocess.Popen[bytes], role: str) -> int:
+    end = time.monotonic() + 20
+    while time.monotonic() < end:
+        for pid in children_of(run.pid):
+            try:
+                cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if role.encode() in cmdline:
+                return pid
+        time.sleep(0.02)
+    raise RuntimeError(f"no {role} process")
+
+
+def wait_running(out: Path, run: subprocess.Popen[bytes]) -> None:
+    """Until the emulator streams frames (the handshake is done)."""
+    end = time.monotonic() + 30
+    while time.monotonic() < end and run.poll() is None:
+        spool = out / "frames.spool"
+        if spool.exists() and spool.stat().st_size > 200_000:
+            return
+        time.sleep(0.02)
+
+
+def garbage(out: Path) -> dict[str, object]:
+    """Datagrams that are not python-can frames, sent to the group during a run."""
+    run = drive_hil(out, duration=0.5)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+    bad = [b"\xff", b"\x00" * 6000, msgpack.packb([1, 2, 3]),
+           msgpack.packb({"arbitration_id": "x", "data": b"1"})]
+    wait_running(out, run)
+    for datagram in bad:
+        sock.sendto(datagram, (GROUP, PORT))
+        time.sleep(0.01)
+    _, err = run.communicate(timeout=120)
+    return {"exit": run.returncode, "stderr": err.decode()[-2000:], "sent": len(bad)}
+
+
+def logger(out: Path) -> dict[str, object]:
+    """python-can's own can.logger on the run's group, beside a run."""
+    log = out / "logger.asc"
+    lg = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "udp_multicast", "-c",
+                           GROUP, "-f", str(log)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE)
+    time.sleep(1.5)  # the logger joins the group
+    run = drive_hil(out / "run", duration=0.2)
+    run.communicate(timeout=120)
+    time.sleep(0.5)
+    lg.send_signal(signal.SIGINT)
+    _, err = lg.communicate(timeout=30)
+    lines = [ln for ln in log.read_text().splitlines() if " Rx " in ln or " Tx " in ln]
+    return {"exit": run.returncode, "logger_frames": len(lines), "logger_err": err.decode()}
+
+
+def stop(out: Path, sig: str) -> dict[str, object]:
+    """SIGINT or SIGTERM to drive-hil run, or its wall timeout, mid-run."""
+    if sig == "timeout":
+        run = drive_hil(out, duration=60.0, wall_timeout=4.0)
+    else:
+        run = drive_hil(out, duration=60.0)
+    wait_running(out, run)
+    kids = children_of(run.pid) if run.poll() is None else []
+    t0 = time.monotonic()
+    if sig != "timeout":
+        run.send_signal(getattr(signal, sig))
+    _, err = run.communicate(timeout=120)
+    left = [p for p in kids if Path(f"/proc/{p}").exists()
+            and Path(f"/proc/{p}/stat").read_text().split()[2] != "Z"]
+    return {"exit": run.returncode, "seconds": time.monotonic() - t0, "orphans": left,
+            "stderr": err.decode()[-2000:]}
+
+
+def sigstop(out: Path, role: str) -> dict[str, object]:
+    """The same lockstep run twice, the second with ``role`` stopped for 2 s mid-run."""
+    a = drive_hil(out / "plain", duration=1.0)
+    a.communicate(timeout=120)
+    b = drive_hil(out / "stopped", duration=1.0)
+    pid = node_pid(b, role)
+    wait_running(out / "stopped", b)
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(2.0)
+    os.kill(pid, signal.SIGCONT)
+    b.communicate(timeout=120)
+    return {"exit": [a.returncode, b.returncode]}
+
+
+def two_runs(out: Path) -> dict[str, object]:
+    """Two runs started in one namespace on one group and axis."""
+    a = drive_hil(out / "a", duration=1.0)
+    b = drive_hil(out / "b", duration=1.0)
+    a.communicate(timeout=120)
+    b.communicate(timeout=120)
+    return {"exit": [a.returncode, b.returncode]}
+
+
+if __name__ == "__main__":
+    case, out = sys.argv[1], Path(sys.argv[2])
+    out.mkdir(parents=True, exist_ok=True)
+    args = sys.argv[3:]
+    result = {"garbage": garbage, "logger": logger, "stop": stop, "sigstop": sigstop,
+              "two_runs": two_runs}[case](out, *args)  # type: ignore[operator]
+    print(json.dumps(result))

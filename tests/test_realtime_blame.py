@@ -1,0 +1,99 @@
+"""Real time blames the right side, checked on a simulated clock (no host timing in it): the
+emulator wakes late for some ticks while every command arrives in time; none of them may be
+counted against the controller, and the watchdog must not fire."""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Iterable
+
+from drive_hil import motors
+from drive_hil.scenario import load_scenario
+from drive_hil.wire.frames import Frame
+from drive_hil.wire.protocol import Protocol
+
+
+class SimClock:
+    def __init__(self) -> None:
+        self.t = 1_000_000_000
+
+    def now_ns(self) -> int:
+        return self.t
+
+    def wall_s(self) -> float:
+        return self.t * 1e-9
+
+
+class ScriptedController:
+    """A frame link whose far end answers each sample ``delay_ns`` after its currents frame,
+    and whose receive wakes the emulator ``oversleep_ns`` late on every ``every``-th wait that
+    times out (a host that schedules the emulator late)."""
+
+    def __init__(self, clock: SimClock, period_ns: int, every: int) -> None:
+        self.clock, self.proto = clock, Protocol(0)
+        self.delay_ns, self.oversleep_ns = period_ns * 3 // 10, period_ns * 12 // 10
+        self.every = every
+        self.queue: list[tuple[int, int, int, bytes]] = []
+        self.n = self.counter = self.seq = self.waits = self.overslept = 0
+
+    def send(self, can_id: int, data: bytes) -> None:
+        p = self.proto
+        if can_id == p.encoder.frame_id:
+            self.seq = int(p.encoder.unpack(data)[p.encoder.index["SampleSeq"]])
+        elif can_id == p.currents.frame_id:
+            cmd = bytes(p.command.pack(self.counter, self.seq, 1.0, -0.5, -0.5, 1))
+            self.counter = (self.counter + 1) % 15
+            self.n += 1
+            heapq.heappush(self.queue, (self.clock.t + self.delay_ns, self.n,
+                                        p.command.frame_id, cmd))
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        limit = self.clock.t + round((timeout or 0.0) * 1e9)
+        if self.queue and self.queue[0][0] <= limit:
+            arrival, _, fid, data = heapq.heappop(self.queue)
+            self.clock.t = max(self.clock.t, arrival)
+            return arrival * 1e-9, fid, data, 0  # stamped at arrival, as the kernel does
+        self.waits += 1
+        late = self.oversleep_ns if self.waits % self.every == 0 else 0
+        self.overslept += bool(late)
+        self.clock.t = max(self.clock.t, limit) + late
+        return None
+
+    def set_filters(self, frame_ids: Iterable[int]) -> None:
+        return None
+
+    def stats(self) -> dict[str, int]:
+        return {}
+
+    def close(self) -> None:
+        return None
+
+
+def test_a_late_emulator_tick_is_not_counted_against_the_controller() -> None:
+    sc = load_scenario("scenarios/pmsm_realtime.toml", ["run.duration_s=0.5",
+                                                        "run.watchdog_periods=2"])
+    clock = SimClock()
+    period_ns = round(sc.run.control_period_s * 1e9)
+    link = ScriptedController(clock, period_ns, every=7)
+    res = motors.emulator_node(sc, link, clock=clock).run()  # type: ignore[arg-type]
+    s = res.summary()
+    assert res.exit_reason == "finished" and res.cycles == sc.cycles
+    assert link.overslept > 50 and s["emulator_late_ticks"] > 50  # the emulator was late
+    assert s["commands"]["late"] == 0  # every command came before its deadline
+    assert s["commands"]["deadline_misses"] == 0 and s["commands"]["lost"] == 0
+    assert s["commands"]["emulator_misses"] > 0  # the samples it published late
+    assert not res.safe_state["entered"]  # the watchdog saw every command
+
+
+def test_a_late_controller_is_still_counted() -> None:
+    """The other half: answers that truly come after their deadline are the controller's."""
+    sc = load_scenario("scenarios/pmsm_realtime.toml", ["run.duration_s=0.2",
+                                                        "run.watchdog_periods=50"])
+    clock = SimClock()
+    period_ns = round(sc.run.control_period_s * 1e9)
+    link = ScriptedController(clock, period_ns, every=10**9)
+    link.delay_ns = period_ns * 3 // 2  # every answer 1.5 periods after its sample
+    res = motors.emulator_node(sc, link, clock=clock).run()  # type: ignore[arg-type]
+    s = res.summary()
+    assert s["emulator_late_ticks"] == 0
+    assert s["commands"]["late"] > 0.9 * res.cycles

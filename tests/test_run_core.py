@@ -1,0 +1,133 @@
+"""The run core (issue 13): any datagram is counted, never fatal; whatever ends a run leaves
+its records and a report that says why; lockstep never depends on the host; a real-time
+emulator that is late does not blame the controller; a second sender is named."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from drive_hil.host import netns
+
+ROOT = Path(__file__).resolve().parent.parent
+needs_netns = pytest.mark.skipif(not netns.available(), reason="no private network namespace")
+
+
+def inside(case: str, out: Path, *args: str, timeout: float = 400) -> dict[str, Any]:
+    r = subprocess.run([*netns.unshare_argv(), sys.executable, "-m", "tests.netns_runs", case,
+                        str(out), *args], capture_output=True, text=True, timeout=timeout,
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def report(out: Path) -> dict[str, Any]:
+    return json.loads((out / "report.json").read_text())
+
+
+def blf_frames(path: Path) -> int:
+    return sum(1 for _ in can.BLFReader(str(path)))
+
+
+@pytest.mark.netns
+@needs_netns
+def test_garbage_datagrams_are_counted_and_the_run_passes(tmp_path: Path) -> None:
+    res = inside("garbage", tmp_path)
+    assert res["exit"] == 0, res["stderr"]
+    rep = report(tmp_path)
+    assert rep["passed"], rep["problems"]
+    # each node received each datagram that is not a frame, counted it and went on
+    assert rep["emulator"]["link"]["bad_datagrams"] == res["sent"]
+    assert rep["controller"]["link"]["bad_datagrams"] == res["sent"]
+
+
+@pytest.mark.netns
+@needs_netns
+def test_python_can_logger_on_the_group_records_every_frame(tmp_path: Path) -> None:
+    res = inside("logger", tmp_path)
+    assert res["exit"] == 0
+    # the emulator's log holds every frame on the bus (its own and the controller's)
+    assert res["logger_frames"] == blf_frames(tmp_path / "run" / "frames.blf") > 2000
+
+
+@pytest.mark.netns
+@needs_netns
+@pytest.mark.parametrize(("sig", "status"), [("SIGINT", 130), ("SIGTERM", 143),
+                                             ("timeout", 1)])
+def test_a_stopped_run_keeps_its_records_and_says_why(tmp_path: Path, sig: str,
+                                                      status: int) -> None:
+    res = inside("stop", tmp_path, sig)
+    assert res["exit"] == status, res["stderr"]
+    assert res["orphans"] == []  # no node outlives run
+    assert "Traceback" not in res["stderr"]
+    rep = report(tmp_path)
+    assert rep["ended_by"] == ("wall_timeout" if sig == "timeout" else "interrupted")
+    assert rep["passed"] is False and rep["cycles"] > 0
+    if sig != "timeout":
+        assert res["seconds"] < 5.0  # both nodes stop within a second; merging takes the rest
+        assert f"interrupted by {sig}" in rep["problems"]
+    with np.load(tmp_path / "trace.npz") as z:
+        assert z["t"].size == rep["cycles"]
+    assert blf_frames(tmp_path / "frames.blf") == rep["emulator"]["log_frames"] > 0
+    assert not (tmp_path / "frames.spool").exists()
+
+
+@pytest.mark.netns
+@needs_netns
+@pytest.mark.parametrize("role", ["controller", "emulator"])
+def test_a_lockstep_peer_stopped_for_2_s_changes_nothing(tmp_path: Path, role: str) -> None:
+    res = inside("sigstop", tmp_path, role)
+    assert res["exit"] == [0, 0]
+    with np.load(tmp_path / "plain" / "trace.npz") as a, \
+            np.load(tmp_path / "stopped" / "trace.npz") as b:
+        assert a.files == b.files
+        for k in a.files:
+            assert np.array_equal(a[k], b[k]), k  # bit for bit
+    stopped = report(tmp_path / "stopped")
+    assert stopped["passed"] and stopped["wall_time_s"] > 2.0
+    if role == "controller":  # the emulator offered the waiting sample again, meanwhile
+        assert stopped["emulator"]["commands"]["reoffers"] > 0
+
+
+@pytest.mark.netns
+@needs_netns
+def test_two_runs_on_one_group_name_the_second_sender(tmp_path: Path) -> None:
+    inside("two_runs", tmp_path)
+    for run in ("a", "b"):
+        rep = report(tmp_path / run)
+        assert rep["passed"] is False
+        assert any(p.startswith("another sender on axis 0") for p in rep["problems"]), \
+            rep["problems"]
+
+
+def _mount_ns_available() -> bool:
+    try:
+        r = subprocess.run(["unshare", "-m", "true"], capture_output=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return r.returncode == 0
+
+
+@pytest.mark.netns
+@needs_netns
+@pytest.mark.skipif(not _mount_ns_available(), reason="no private mount namespace (needs root)")
+def test_a_full_disk_gives_one_clear_line_per_process_and_exit_2(tmp_path: Path) -> None:
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    script = (f"mount -t tmpfs -o size=400k tmpfs {disk} && exec {sys.executable} -m "
+              f"drive_hil.cli run scenarios/pmsm_seed.toml --out {disk}/out --no-plots "
+              "--quiet --set run.duration_s=5")
+    r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True,
+                       timeout=300, cwd=ROOT)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert lines and all(ln.startswith("drive-hil: error: cannot write ") for ln in lines), lines
+    assert "No space left on device" in lines[0]
