@@ -30,6 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
 DOC = ROOT / "docs" / "performance.md"
 GROUP = "udp_multicast:239.74.163.2"
+#: the lockstep loop measured with the lean links' busy-poll receive too
+BUSY_POLL_US = 200.0
 
 
 def stats(samples: list[float]) -> dict[str, float]:
@@ -45,11 +47,10 @@ def repeat(fn: Callable[[], float], reps: int) -> dict[str, float]:
 
 
 def plant_pmsm_us(periods: int) -> float:
-    from drive_hil.config import Scenario
+    from drive_hil.models.pmsm import PmsmParams
     from emulator.plant import pmsm
 
-    sc = Scenario()
-    step = pmsm.make_stepper(sc.plant_params(), sc.run.control_period_s, sc.plant.substeps)
+    step = pmsm.make_stepper(PmsmParams(), 1e-4, 2)
     x: pmsm.State = (0.0, 0.0, 0.0, 0.0)
     u = (20.0, 30.0, 0.5)
     t0 = time.process_time()
@@ -140,6 +141,61 @@ def gem_pmsm_us(periods: int) -> float | None:
 # ------------------------------------------------------------------ 2. lockstep against echo
 
 
+RAW_GROUP, RAW_PORT = "239.74.163.9", 43290
+
+
+def raw_echo_per_s(n: int) -> float:
+    """The plain socket module's 1:1 echo between two processes (no python-can)."""
+    server = subprocess.Popen([sys.executable, "-m", "bench.echo", "raw-server", RAW_GROUP,
+                               str(RAW_PORT)], cwd=ROOT)
+    try:
+        out = subprocess.run([sys.executable, "-m", "bench.echo", "raw-client", RAW_GROUP,
+                              str(RAW_PORT), str(n)], cwd=ROOT, capture_output=True, text=True,
+                             timeout=300, check=True)
+    finally:
+        server.wait(timeout=30)
+    return float(json.loads(out.stdout)["per_s"])
+
+
+def c_program(name: str) -> tuple[Path | None, str | None]:
+    """bench/c/NAME.c built with the system compiler into a temporary folder, or the reason
+    there is none."""
+    import shutil
+
+    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if cc is None:
+        return None, "no C compiler (cc, gcc, clang) on PATH"
+    exe = Path(tempfile.gettempdir()) / f"drive-hil-bench-{name}"
+    r = subprocess.run([cc, "-O2", "-o", str(exe), str(ROOT / "bench" / "c" / f"{name}.c")],
+                       capture_output=True, text=True, timeout=120)
+    if r.returncode != 0:
+        return None, f"{cc} failed: {r.stderr.strip()[-300:]}"
+    return exe, None
+
+
+def c_echo_per_s(n: int) -> float | None:
+    exe, _ = c_program("echo")
+    if exe is None:
+        return None
+    port = str(RAW_PORT + 1)
+    server = subprocess.Popen([str(exe), "server", RAW_GROUP, port])
+    try:
+        out = subprocess.run([str(exe), "client", RAW_GROUP, port, str(n)], capture_output=True,
+                             text=True, timeout=300, check=True)
+    finally:
+        server.wait(timeout=30)
+    return float(json.loads(out.stdout)["per_s"])
+
+
+def c_tick_floor(hz: int, seconds: float) -> dict[str, Any] | None:
+    exe, _ = c_program("tick")
+    if exe is None:
+        return None
+    out = subprocess.run([str(exe), str(hz), str(seconds)], capture_output=True, text=True,
+                         timeout=600, check=True)
+    return dict(json.loads(out.stdout))
+
+
 def echo_per_s(spec: str, n: int, frames_out: int = 1) -> float:
     server = subprocess.Popen([sys.executable, "-m", "bench.echo", "server", spec], cwd=ROOT)
     try:
@@ -164,8 +220,12 @@ def lockstep(spec: str, duration_s: float, extra: list[str] | None = None) -> di
         rep = run_scenario(sc, parse_spec(spec), Path(d), sets, lan=False, plots=False,
                            progress=False, wall_timeout_s=600)
     emu = rep["emulator"]
+    cycles = max(1, emu["cycles"])
     return {"cycles_per_s": emu["cycles"] / emu["wall_time_s"], "passed": rep["passed"],
-            "latency_us": rep["latency_us"]}
+            "latency_us": rep["latency_us"],
+            "cpu_per_sim_s": (emu["cpu_s"] + rep["controller"]["cpu_s"]) / rep["sim_time_s"],
+            "frames_per_node_per_cycle": (emu["frames"]["rx"] + emu["link"].get("own_echoes", 0))
+            / cycles, "peak_rss_mib": emu.get("peak_rss_mib")}
 
 
 def axes_run(spec: str, n_axes: int, duration_s: float,
@@ -190,7 +250,7 @@ def axes_run(spec: str, n_axes: int, duration_s: float,
             for p in procs:
                 p.kill()
             raise SystemExit(f"bench: {n_axes} axes on {spec} did not finish in 900 s") from None
-        rates, cpu, frames, seen, cycles = [], 0.0, 0, 0, 0
+        rates, cpu, frames, seen, cycles, delivered = [], 0.0, 0, 0, 0, 0
         for axis in range(n_axes):
             paths = [Path(d) / f"a{axis}" / f"{role}.json" for role in ("emulator", "controller")]
             missing = [p.name for p in paths if not p.exists()]
@@ -202,13 +262,18 @@ def axes_run(spec: str, n_axes: int, duration_s: float,
             cpu += emu["cpu_s"] + ctrl["cpu_s"]  # the nodes' own loops, start-up excluded
             frames += emu["frames"]["tx"] + emu["frames"]["rx"]
             seen += emu["frames"]["rx"] + ctrl["frames"]["rx"]  # reached Python, own aside
+            # what each node's socket took in: frames for it, and its own looped back
+            delivered += (emu["frames"]["rx"] + ctrl["frames"]["rx"]
+                          + emu.get("link", {}).get("own_echoes", 0)
+                          + ctrl.get("link", {}).get("own_echoes", 0))
             cycles += emu["cycles"]
     sim = duration_s * n_axes
     # bits on a 1 Mbit/s bus at the loop's own rate: 3 frames of ~125 bits per cycle per axis
     bus_load = sum(rates) * 3 * 125 / 1e6
     return {"cycles_per_s_per_axis": statistics.median(rates),
             "cpu_s_per_axis_s": cpu / sim, "bus_load": bus_load, "frames": frames,
-            "frames_in_per_node_cycle": seen / (2 * cycles) if cycles else None}
+            "frames_in_per_node_cycle": seen / (2 * cycles) if cycles else None,
+            "frames_per_node_per_cycle": delivered / (2 * cycles) if cycles else None}
 
 
 def axes_only(spec: str, duration_s: float) -> dict[str, Any]:
@@ -271,23 +336,48 @@ def run_all(quick: bool) -> dict[str, Any]:
 
     dur = 0.2 if quick else 1.0
     n_echo = int(dur / 1e-4)
-    echo, echo2, lock, lat = [], [], [], []
+    echo, echo2, lock, lock_bp, lat, raw, c_echo, cpu, cpu_bp = ([] for _ in range(9))
     for _ in range(reps):  # alternate, so drift hits all alike
         echo.append(echo_per_s(GROUP, n_echo))
         echo2.append(echo_per_s(GROUP, n_echo, frames_out=2))
+        raw.append(raw_echo_per_s(n_echo))
+        ce = c_echo_per_s(n_echo)
+        if ce is not None:
+            c_echo.append(ce)
         r = lockstep(GROUP, dur)
         lock.append(r["cycles_per_s"])
         lat.append(r["latency_us"]["p50"])
+        cpu.append(r["cpu_per_sim_s"])
+        r = lockstep(GROUP, dur, [f"run.busy_poll_us={BUSY_POLL_US}"])
+        lock_bp.append(r["cycles_per_s"])
+        cpu_bp.append(r["cpu_per_sim_s"])
     res["echo_cycles_per_s"] = statistics.median(echo)
+    res["raw_echo_cycles_per_s"] = statistics.median(raw)
+    res["c_echo_cycles_per_s"] = statistics.median(c_echo) if c_echo else None
+    res["c_echo_skipped"] = None if c_echo else c_program("echo")[1]
     res["lockstep_cycles_per_s"] = statistics.median(lock)
     res["lockstep_vs_echo"] = statistics.median([a / b for a, b in zip(lock, echo, strict=True)])
+    res["lockstep_busy_poll_cycles_per_s"] = statistics.median(lock_bp)
+    res["lockstep_busy_poll_vs_echo"] = statistics.median(
+        [a / b for a, b in zip(lock_bp, echo, strict=True)])
+    res["lockstep_cpu_per_sim_s"] = statistics.median(cpu)
+    res["lockstep_busy_poll_cpu_per_sim_s"] = statistics.median(cpu_bp)
     res["echo_2to1_cycles_per_s"] = statistics.median(echo2)
     res["lockstep_vs_echo_2to1"] = statistics.median(
         [a / b for a, b in zip(lock, echo2, strict=True)])
     res["rtf_at_0p1ms"] = res["lockstep_cycles_per_s"] * 1e-4
+    res["rtf_at_0p1ms_busy_poll"] = res["lockstep_busy_poll_cycles_per_s"] * 1e-4
     res["loop_detail"] = {"bus": GROUP, "echo": stats(echo), "echo_2to1": stats(echo2),
-                          "lockstep": stats(lock),
+                          "raw_echo": stats(raw), "c_echo": stats(c_echo) if c_echo else None,
+                          "lockstep": stats(lock), "lockstep_busy_poll": stats(lock_bp),
+                          "busy_poll_us": BUSY_POLL_US,
                           "lockstep_latency_p50_us": stats(lat)}
+    # emulator memory: a short and a long lockstep run (60 s; --quick: 10 s)
+    long_s = 10.0 if quick else 60.0
+    res["emulator_rss_mib"] = {
+        "1s": lockstep(GROUP, 1.0)["peak_rss_mib"],
+        "60s": lockstep(GROUP, long_s, [f"run.busy_poll_us={BUSY_POLL_US}"])["peak_rss_mib"],
+        "long_run_s": long_s}
 
     res["axes"] = {}
     for n in (1, 2, 4, 8):
@@ -295,8 +385,14 @@ def run_all(quick: bool) -> dict[str, Any]:
 
     rt_dur = 2.0 if quick else 10.0
     res["realtime"] = {}
+    res["realtime_floor"] = {}
     for hz in (1000, 2000, 5000, 10000):
+        floor = c_tick_floor(hz, rt_dur)  # the host's own floor, in the same run
         res["realtime"][str(hz)] = realtime_run(GROUP, hz, rt_dur)
+        res["realtime_floor"][str(hz)] = floor["miss_rate"] if floor else None
+        res["realtime"][str(hz)]["floor"] = floor
+    res["realtime_floor_skipped"] = None if res["realtime_floor"]["1000"] is not None \
+        else c_program("tick")[1]
     clean = [int(hz) for hz, r in res["realtime"].items() if r["deadline_misses"] == 0]
     res["realtime_max_hz_without_miss"] = max(clean) if clean else None
     n_frames = 200_000 if quick else 1_000_000
@@ -335,7 +431,10 @@ def realtime_run(spec: str, hz: int, duration_s: float) -> dict[str, Any]:
             "latency_max_us": rep["latency_us"]["max"],
             "jitter_p99_us": rep["tick_jitter_us"]["p99"],
             "jitter_max_us": rep["tick_jitter_us"]["max"],
-            "tick_misses": rep["tick_misses"], "cycles": rep["cycles"]}
+            "tick_misses": rep["tick_misses"], "cycles": rep["cycles"],
+            "emulator_late_ticks": rep["emulator_late_ticks"],
+            "late_tick_rate": rep["emulator_late_ticks"] / max(1, rep["cycles"]),
+            "controller_late_commands": rep["controller_late_commands"]}
 
 
 # ------------------------------------------------------------------------- 5. analysis
@@ -406,36 +505,59 @@ def tables(res: dict[str, Any]) -> str:
         "",
         f"| loop over {res['loop_detail']['bus']} (private namespace) | cycles/s |",
         "|---|---|",
+        f"| C echo, two processes (floor) | {_fmt(res.get('c_echo_cycles_per_s'), '.0f')} |"
+        + (f" skipped: {res['c_echo_skipped']}" if res.get("c_echo_skipped") else ""),
+        f"| plain `socket`-module echo, two processes | "
+        f"{_fmt(res.get('raw_echo_cycles_per_s'), '.0f')} |",
         f"| bare python-can echo, two processes | {_fmt(res['echo_cycles_per_s'], '.0f')} |",
         f"| drive-hil lockstep, seed scenario | {_fmt(res['lockstep_cycles_per_s'], '.0f')} |",
-        f"| **lockstep / echo** | **{_fmt(res['lockstep_vs_echo'], '.2f')}** |",
+        f"| **lockstep / python-can echo** | **{_fmt(res['lockstep_vs_echo'], '.2f')}** |",
+        f"| drive-hil lockstep, busy-poll receive "
+        f"({_fmt(res['loop_detail'].get('busy_poll_us'), '.0f')} us) | "
+        f"{_fmt(res.get('lockstep_busy_poll_cycles_per_s'), '.0f')} |",
+        f"| **lockstep busy-poll / python-can echo** | "
+        f"**{_fmt(res.get('lockstep_busy_poll_vs_echo'), '.2f')}** |",
         f"| echo with the protocol's frame count (2 out, 1 back) | "
         f"{_fmt(res['echo_2to1_cycles_per_s'], '.0f')} |",
         f"| lockstep / 2:1 echo | {_fmt(res['lockstep_vs_echo_2to1'], '.2f')} |",
-        f"| real-time factor at 0.1 ms | {_fmt(res['rtf_at_0p1ms'], '.2f')} |",
+        f"| real-time factor at 0.1 ms (blocking / busy-poll) | "
+        f"{_fmt(res['rtf_at_0p1ms'], '.2f')} / {_fmt(res.get('rtf_at_0p1ms_busy_poll'), '.2f')} |",
+        f"| CPU s of both nodes per simulated s (blocking / busy-poll) | "
+        f"{_fmt(res.get('lockstep_cpu_per_sim_s'), '.2f')} / "
+        f"{_fmt(res.get('lockstep_busy_poll_cpu_per_sim_s'), '.2f')} |",
         "",
-        "| axes on one bus | cycles/s per axis | CPU s per simulated axis-s | 1 Mbit/s bus load |",
-        "|---|---|---|---|",
+        "| emulator peak RSS, lockstep | MiB |",
+        "|---|---|",
+        f"| 1 s | {_fmt((res.get('emulator_rss_mib') or {}).get('1s'))} |",
+        f"| {_fmt((res.get('emulator_rss_mib') or {}).get('long_run_s'))} s | "
+        f"{_fmt((res.get('emulator_rss_mib') or {}).get('60s'))} |",
+        "",
+        "| axes on one bus | cycles/s per axis | CPU s per simulated axis-s | 1 Mbit/s bus load "
+        "| frames per node per cycle |",
+        "|---|---|---|---|---|",
     ]
     for n, a in res["axes"].items():
         lines.append(f"| {n} | {a['cycles_per_s_per_axis']:.0f} | {a['cpu_s_per_axis_s']:.2f} "
-                     f"| {a['bus_load']:.2f} |")
+                     f"| {a['bus_load']:.2f} | {_fmt(a.get('frames_per_node_per_cycle'))} |")
     rt = res.get("realtime")
     if rt:
         lines += [
             "",
-            "| real time, udp_multicast | miss rate | latency p50 / p99 / max [us] "
+            "| real time, udp_multicast | commands late or missing | emulator late ticks "
+            "| bare C tick loop, late (floor) | latency p50 / p99 / max [us] "
             "| tick jitter p99 / max [us] |",
-            "|---|---|---|---|",
+            "|---|---|---|---|---|---|",
         ]
         for hz, r in rt.items():
+            floor = (res.get("realtime_floor") or {}).get(hz)
             lines.append(
                 f"| {int(hz) / 1000:g} kHz, {r['cycles']} cycles | {r['miss_rate']:.4f} | "
+                f"{_fmt(r.get('late_tick_rate'), '.4f')} | {_fmt(floor, '.4f')} | "
                 f"{_fmt(r['latency_p50_us'], '.0f')} / {_fmt(r['latency_p99_us'], '.0f')} / "
                 f"{_fmt(r['latency_max_us'], '.0f')} | {_fmt(r['jitter_p99_us'], '.0f')} / "
                 f"{_fmt(r['jitter_max_us'], '.0f')} |")
         lines.append(f"| highest rate without a miss | "
-                     f"{_fmt(res.get('realtime_max_hz_without_miss'))} Hz | | |")
+                     f"{_fmt(res.get('realtime_max_hz_without_miss'))} Hz | | | | |")
     ad = res.get("analyze_detail")
     if ad:
         lines += [

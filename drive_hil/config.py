@@ -85,6 +85,10 @@ class RunConfig:
     emulator_cpu: int | None = field(default=None, metadata={"min": 0})
     controller_cpu: int | None = field(default=None, metadata={"min": 0})
     lock_memory: bool = False
+    #: drive-hil's lean links spin this long on a non-blocking receive before they sleep in
+    #: the kernel: a lockstep round trip then pays no wake-up latency (measured in
+    #: docs/performance.md). It costs CPU while the peer computes; 0 always sleeps.
+    busy_poll_us: float = field(default=0.0, metadata={"min": 0.0, "max": 100000.0})
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -13,7 +14,7 @@ from drive_hil.units import RPM
 
 
 def write_plots(sc: Scenario, trace: dict[str, np.ndarray], out: Path,
-                series: dict[str, list[float]] | None = None) -> list[Path]:
+                series: dict[str, Any] | None = None) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,7 +65,7 @@ def write_plots(sc: Scenario, trace: dict[str, np.ndarray], out: Path,
     fig.suptitle(f"{sc.name}: currents and torque")
     paths.append(_save(fig, out / "currents.png", plt))
 
-    if series and series.get("t") and kind.estimates_plot is not None:
+    if series and len(series.get("t", ())) and kind.estimates_plot is not None:
         paths.append(_save(kind.estimates_plot(sc, series, trace, out, plt),
                            out / "estimates.png", plt))
 

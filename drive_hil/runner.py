@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -49,10 +50,12 @@ from drive_hil.wire.protocol import Protocol
 EMULATOR_JSON = "emulator.json"
 CONTROLLER_JSON = "controller.json"
 REPORT_JSON = "report.json"
+ESTIMATES_NPZ = "estimates.npz"
 #: a node gets this long after SIGTERM to write its records before SIGKILL
 GRACE_S = 5.0
 #: every file a run writes (the log file's name comes from the scenario)
 OUTPUTS = (EMULATOR_JSON, CONTROLLER_JSON, REPORT_JSON, TRACE_NPZ, FRAMES_SPOOL, TRACE_SPOOL,
+           ESTIMATES_NPZ,
            "speed.png", "currents.png", "voltages.png", "estimates.png")
 
 
@@ -133,7 +136,8 @@ def _link(sc: Scenario, spec: BusSpec, lan: bool, role: str) -> Any:
     if sc.run.receive_filters:
         p = Protocol(sc.run.axis)
         ids = p.emulator_rx_ids() if role == "emulator" else p.controller_rx_ids()
-    return open_link(spec, lan=lan, axis=sc.run.axis, receive_ids=ids)
+    return open_link(spec, lan=lan, axis=sc.run.axis, receive_ids=ids,
+                     busy_poll_s=sc.run.busy_poll_us * 1e-6)
 
 
 def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
@@ -154,10 +158,18 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
         link.close()
         recorder.close()
     summary = result.summary()
+    series = summary.pop("estimates_series", {})
+    if series:  # columns in a file of their own: emulator.json stays small
+        try:
+            np.savez(out / ESTIMATES_NPZ, **series)
+        except OSError as exc:
+            raise RecordError(f"cannot write {out / ESTIMATES_NPZ}: {exc.strerror}") from exc
     summary["log_file"] = sc.run.log_file
     summary["pid"] = os.getpid()
     summary["log_frames"] = recorder.frame_count
     summary["host_realtime"] = applied
+    # peak resident memory of this process (KiB on Linux): flat whatever the run's length
+    summary["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 2)
     write_json(out / EMULATOR_JSON, _clean(summary))
     if not standalone:
         return 0 if result.exit_reason == "finished" else 1
@@ -168,8 +180,10 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     problems = [] if result.exit_reason == "finished" else [
         f"emulator ended: {result.exit_reason}"]
     trace = _load_trace(out)
-    report = build_report(sc, str(spec), json.loads(json.dumps(_clean(summary), default=str)),
-                          None, trace, {"emulator": os.getpid(), "controller": None},
+    emu = json.loads(json.dumps(_clean(summary), default=str))
+    emu["estimates_series"] = series
+    report = build_report(sc, str(spec), emu, None, trace,
+                          {"emulator": os.getpid(), "controller": None},
                           result.wall_time_s, problems)
     report["log_file"] = str(out / sc.run.log_file)
     write_json(out / REPORT_JSON, _clean(report))
@@ -192,12 +206,16 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
     return 0 if result.exit_reason == "finished" else 1
 
 
-def _load_trace(out: Path) -> dict[str, np.ndarray]:
+def _load_npz(path: Path) -> dict[str, np.ndarray]:
     try:
-        with np.load(out / TRACE_NPZ) as z:
+        with np.load(path) as z:
             return {k: z[k] for k in z.files}
     except (OSError, ValueError):
-        return {"t": np.zeros(0)}
+        return {}
+
+
+def _load_trace(out: Path) -> dict[str, np.ndarray]:
+    return _load_npz(out / TRACE_NPZ) or {"t": np.zeros(0)}
 
 
 # ----------------------------------------------------------------------------- drive-hil run
@@ -349,6 +367,8 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     emu = _read_json(out / EMULATOR_JSON)
     ctrl = _read_json(out / CONTROLLER_JSON)
     trace = _load_trace(out)
+    if emu is not None:
+        emu["estimates_series"] = _load_npz(out / ESTIMATES_NPZ)
     if emu is None:
         problems.append("the emulator wrote no results"
                         + (" (its frames and trace up to the end are kept)" if log_frames

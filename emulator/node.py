@@ -21,6 +21,7 @@ and record every frame sent and received (not the node's own echoes).
 
 from __future__ import annotations
 
+import array
 import contextlib
 import ctypes
 import gc
@@ -107,7 +108,7 @@ class EmulatorResult:
     trace: dict[str, np.ndarray]
     timing: dict[str, Any] = field(default_factory=dict)
     faults_injected: dict[int, int] = field(default_factory=dict)
-    estimates_series: dict[str, list[float]] = field(default_factory=dict)
+    estimates_series: dict[str, np.ndarray] = field(default_factory=dict)
     events: list[dict[str, Any]] = field(default_factory=list)
     cpu_s: float = 0.0
     frames: list[tuple[float, int, bytes, bool]] = field(repr=False, default_factory=list)
@@ -217,7 +218,11 @@ class EmulatorNode:
         self.state = self.S.INIT
         self.fault = self.F.NONE
         self.commands_lost = 0
-        self.estimates: list[tuple[float, str, dict[str, float]]] = []
+        # every estimate frame received: simulated time, set index, its values (flat doubles:
+        # bounded memory for runs of any length)
+        self._est_sets = list(plant.estimate_sets)
+        self._est_width = max((len(v) for v in plant.estimate_sets.values()), default=0)
+        self.estimates = array.array("d")
         self.sim_time = 0.0
         self.events: list[dict[str, Any]] = []
         self.reset_requested = False
@@ -322,9 +327,13 @@ class EmulatorNode:
         except ValueError:  # a set the DBC's value table does not name
             self.rx.out_of_range += 1
             return
-        values.pop("E2E_CRC")
-        values.pop("E2E_Counter")
-        self.estimates.append((self.sim_time, set_name, values))
+        if set_name not in self._est_sets:
+            return  # a set this motor kind does not publish
+        signals = self.plant.estimate_sets[set_name]
+        row = [self.sim_time, float(self._est_sets.index(set_name))]
+        row += [float(values[sig]) for sig in signals]
+        row += [0.0] * (self._est_width - len(signals))
+        self.estimates.extend(row)
 
     def _request(self, data: bytes) -> None:
         values = self._checked(Protocol.REQUEST, self.proto.request, data)
@@ -701,30 +710,33 @@ class EmulatorNode:
             frames=self.rec.frames if isinstance(self.rec, MemoryRecorder) else [],
         )
 
-    def _series(self) -> dict[str, list[float]]:
+    def _series(self) -> dict[str, np.ndarray]:
         """Estimates as columns: t (simulated, at receipt) and each signal. A row is complete
         when the last of the motor's estimate sets arrives (the sets are sent together); it
-        takes the newest of each other set."""
-        sets = list(self.plant.estimate_sets)
-        if not sets:
+        takes the newest of each other set received before it. Vectorized: no object per
+        row, whatever the run's length."""
+        sets = self._est_sets
+        if not sets or not self.estimates:
             return {}
-        latest: dict[str, dict[str, float]] = {}
-        rows = []
-        for t, name, v in self.estimates:
-            if name not in sets:
-                continue
-            latest[name] = v
-            if name == sets[-1] and len(latest) == len(sets):
-                merged: dict[str, float] = {}
-                for n in sets:
-                    merged.update(latest[n])
-                rows.append((t, merged))
-        if not rows:
+        width = 2 + self._est_width
+        rows = np.frombuffer(self.estimates, dtype=np.float64).reshape(-1, width)
+        which = rows[:, 1].astype(np.int64)
+        last = which == len(sets) - 1
+        out: dict[str, np.ndarray] = {}
+        for idx, name in enumerate(sets):
+            mine = which == idx
+            # for every row, the index of the newest row of this set up to it (-1: none yet)
+            newest = np.maximum.accumulate(np.where(mine, np.arange(len(rows)), -1))
+            ok = last & (newest >= 0)
+            last = ok
+            for j, sig in enumerate(self.plant.estimate_sets[name]):
+                out[sig] = rows[newest, 2 + j]
+        if not last.any():
             return {}
-        out: dict[str, list[float]] = {"t": [t for t, _ in rows]}
-        for name in rows[0][1]:
-            out[name] = [v[name] for _, v in rows]
-        return out
+        series = {"t": rows[last, 0].copy()}
+        for sig, col in out.items():
+            series[sig] = col[last].copy()
+        return series
 
 
 def _link_stats(link: Any) -> dict[str, int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -243,7 +244,85 @@ def test_adaptive_run_plots_its_estimates(tmp_path: Any) -> None:
 
     sc, e, _ = run_srm([*ADAPTIVE, "controller.update_law=least_squares", "run.duration_s=0.2"],
                        "srm-plots")
-    assert e.estimates_series.get("t"), "the estimates came over the bus"
+    assert len(e.estimates_series.get("t", ())), "the estimates came over the bus"
     paths = write_plots(sc, e.trace, tmp_path, e.estimates_series)
     assert (tmp_path / "estimates.png") in paths
     assert (tmp_path / "estimates.png").stat().st_size > 10_000
+
+
+# ---------------------------------------------------------------- the diodes inside the model
+
+
+def test_a_stopped_srm_under_negative_voltage_stays_at_rest() -> None:
+    """Issue 16: phases at zero current under -v_dc carry no current in any RK4 stage, so
+    they make no torque: the rotor does not creep."""
+    p = srm.SrmParams()
+    for stepper in (srm.make_stepper(p, 1e-4, 2),
+                    lambda x, u: srm.step(x, u, p, 1e-4, 2)):
+        x: srm.State = (0.0, 0.0, 0.0, 0.0, 0.075)
+        for _ in range(20000):
+            x = stepper(x, (-200.0, -200.0, -200.0, 0.0))
+        assert x[:3] == (0.0, 0.0, 0.0)
+        assert abs(x[srm.OMEGA]) < 1e-12 and abs(x[srm.THETA] - 0.075) < 1e-9
+
+
+def _run(stepper: Callable[..., srm.State], x: srm.State, u: tuple[float, ...],
+         steps: int) -> srm.State:
+    for _ in range(steps):
+        x = stepper(x, u)
+    return x
+
+
+def test_rk4_keeps_fourth_order_where_the_clamp_acts() -> None:
+    """Phase 1 conducts while phases 2 and 3 sit at zero under -200 V (the clamp acts in every
+    stage): halving the step divides the error by about 16."""
+    p = srm.SrmParams()
+    x0: srm.State = (5.0, 0.0, 0.0, 20.0, 0.3)
+    u = (60.0, -200.0, -200.0, 2.0)
+    t_end = 4e-3
+    ref = _run(srm.make_stepper(p, t_end / 2048, 1), x0, u, 2048)
+    errors = []
+    for n in (32, 64, 128):
+        x = _run(srm.make_stepper(p, t_end / n, 1), x0, u, n)
+        assert x[1] == x[2] == 0.0
+        errors.append(max(abs(a - b) / max(abs(b), 1.0) for a, b in zip(x, ref, strict=True)))
+    ratios = [errors[i] / errors[i + 1] for i in range(2)]
+    assert all(12.0 < r < 20.0 for r in ratios), (errors, ratios)
+
+
+def test_energy_balance_across_the_clamp() -> None:
+    """Electrical input = copper loss + mechanical work (with friction) + change of the stored
+    1/2 L i^2, integrated along a trajectory on which phase 1's current falls to zero and
+    stays there (the diodes), within 1e-5 of the input energy."""
+    p = srm.SrmParams()
+    u = (-200.0, 80.0, -200.0, 3.0)
+    dt, n = 2e-6, 2500  # 5 ms
+
+    def f(y: tuple[float, ...]) -> tuple[float, ...]:
+        x = y[:5]
+        dx = srm.derivatives(x, u, p)  # type: ignore[arg-type]
+        i = [v if v > 0.0 else 0.0 for v in x[:3]]  # what flows through the bridge
+        p_in = sum(u[k] * i[k] for k in range(3))
+        p_cu = sum(p.r * i[k] ** 2 for k in range(3))
+        # the torque the plant itself integrates, from its own speed derivative
+        t_e = p.j * dx[srm.OMEGA] + p.b * x[srm.OMEGA] + u[3]
+        return (*dx, p_in, p_cu, t_e * x[srm.OMEGA])
+
+    y: tuple[float, ...] = (20.0, 3.0, 0.0, 30.0, 0.2, 0.0, 0.0, 0.0)
+    e_mag0 = srm.magnetic_coenergy_terms(y[:5], p)  # type: ignore[arg-type]
+    clamped_at = None
+    for step in range(n):
+        k1 = f(y)
+        k2 = f(tuple(a + 0.5 * dt * b for a, b in zip(y, k1, strict=True)))
+        k3 = f(tuple(a + 0.5 * dt * b for a, b in zip(y, k2, strict=True)))
+        k4 = f(tuple(a + dt * b for a, b in zip(y, k3, strict=True)))
+        y = tuple(a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+                  for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True))
+        y = (*(max(v, 0.0) for v in y[:3]), *y[3:])
+        if clamped_at is None and y[0] == 0.0:
+            clamped_at = step
+    assert clamped_at is not None and clamped_at < n // 2  # the clamp acted, early on
+    e_in, e_cu, w_mech = y[5:]
+    d_mag = srm.magnetic_coenergy_terms(y[:5], p) - e_mag0  # type: ignore[arg-type]
+    assert e_in > 1.0
+    assert abs(e_in - e_cu - w_mech - d_mag) < 1e-5 * e_in, (e_in, e_cu, w_mech, d_mag)

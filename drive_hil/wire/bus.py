@@ -219,7 +219,8 @@ LINK_OPTIONS = ("link", "fd", "port", "port_per_axis", "hop_limit")
 
 
 def open_link(spec: str | BusSpec, *, lan: bool = False, axis: int = 0,
-              receive_ids: Iterable[int] | None = None, fd: bool = False) -> FrameLink:
+              receive_ids: Iterable[int] | None = None, fd: bool = False,
+              busy_poll_s: float = 0.0) -> FrameLink:
     """The frame link a spec names, its receive filters set before the first frame.
 
     ``socketcan`` and ``udp_multicast`` get drive-hil's lean links (raw AF_CAN; multicast
@@ -255,9 +256,10 @@ def open_link(spec: str | BusSpec, *, lan: bool = False, axis: int = 0,
                 raise BusSpecError(f"socketcan interface {bs.channel} is not available or not "
                                    "up on this kernel (see `drive-hil vcan up`, or use --bus "
                                    "auto / udp_multicast)")
-            link = SocketcanLink(bs.channel, fd=fd)
+            link = SocketcanLink(bs.channel, fd=fd, busy_poll_s=busy_poll_s)
         else:
-            link = McastLink(bs.channel, port, int(opts.get("hop_limit", 1)), fd=fd)
+            link = McastLink(bs.channel, port, int(opts.get("hop_limit", 1)), fd=fd,
+                             busy_poll_s=busy_poll_s)
     else:
         if bs.is_multicast:
             opts["port"] = port

@@ -64,8 +64,52 @@ def pack_frame(can_id: int, data: bytes, timestamp: float, fd: bool = False) -> 
                      _TAIL_FD if fd else _TAIL_CLASSIC))
 
 
+_P_ID = len(_HEAD) + 8
+_P_FLAGS = _P_ID + len(_ID)
+_N_FLAGS, _N_DATA = len(_FLAGS_STD), len(_DATA)
+
+
+def _unpack_standard(d: bytes, timestamp: float) -> Frame | None:
+    """The common case without msgpack: a standard-ID data frame laid out byte for byte as
+    python-can (and :func:`pack_frame`) write it. None when the layout differs (then the
+    general decoder decides)."""
+    if not d.startswith(_HEAD) or d[_P_ID:_P_FLAGS] != _ID:
+        return None
+    pos = _P_FLAGS
+    b = d[pos]
+    if b < 0x80:
+        can_id, pos = b, pos + 1
+    elif b == 0xCD:
+        can_id, pos = (d[pos + 1] << 8) | d[pos + 2], pos + 3
+    elif b == 0xCC:
+        can_id, pos = d[pos + 1], pos + 2
+    else:
+        return None
+    if can_id > 0x7FF or d[pos:pos + _N_FLAGS] != _FLAGS_STD:
+        return None
+    pos += _N_FLAGS
+    dlc = d[pos]
+    pos += 1
+    if d[pos:pos + _N_DATA] != _DATA:
+        return None
+    pos += _N_DATA
+    n = d[pos]
+    data = d[pos + 1:pos + 1 + n]
+    tail = d[pos + 1 + n:]
+    if dlc != n or len(data) != n:
+        return None
+    if tail == _TAIL_CLASSIC and n <= 8:
+        return timestamp, can_id, data, 0
+    if tail == _TAIL_FD and n <= 64:
+        return timestamp, can_id, data, FLAG_FD
+    return None
+
+
 def unpack_frame(datagram: bytes, timestamp: float) -> Frame | None:
     """A frame from a python-can datagram, or None for anything that is not one."""
+    frame = _unpack_standard(datagram, timestamp)
+    if frame is not None:
+        return frame
     try:
         d = msgpack.unpackb(datagram, raw=False)
     except Exception:  # msgpack raises several types for garbage
@@ -90,9 +134,14 @@ class McastLink:
     """A frame link on one multicast group and port (IPv4)."""
 
     def __init__(self, group: str, port: int = DEFAULT_PORT, hop_limit: int = 1,
-                 fd: bool = False) -> None:
+                 fd: bool = False, busy_poll_s: float = 0.0) -> None:
         self.group, self.port, self.fd = group, port, fd
+        self.busy_poll_s = busy_poll_s
         self.bad_datagrams = 0
+        self.own_echoes = 0
+        # the kernel loops every datagram back to every member, the sender too: the last ones
+        # sent, byte for byte (each carries its own timestamp), are dropped before decoding
+        self._sent: dict[bytes, None] = {}
         self._ids: frozenset[int] | None = None
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -116,15 +165,24 @@ class McastLink:
         return self.sock.fileno()
 
     def send(self, can_id: int, data: bytes) -> None:
-        self.sock.sendto(pack_frame(can_id, data, time.time(), self.fd and len(data) > 8),
-                         self._dest)
+        datagram = pack_frame(can_id, data, time.time(), self.fd and len(data) > 8)
+        sent = self._sent
+        sent[datagram] = None
+        if len(sent) > 64:
+            del sent[next(iter(sent))]
+        self.sock.sendto(datagram, self._dest)
 
     def recv(self, timeout: float | None) -> Frame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
+        now = time.monotonic()
+        deadline = None if timeout is None else now + timeout
+        spin_until = now + (self.busy_poll_s if timeout is None
+                            else min(timeout, self.busy_poll_s))
         while True:
             try:
                 datagram, anc, _, _ = self.sock.recvmsg(4096, ANCILLARY_SIZE)
             except BlockingIOError:
+                if time.monotonic() < spin_until:  # busy-poll: no wake-up latency
+                    continue
                 # select, not poll: its timeout has microsecond resolution (poll rounds up to
                 # whole milliseconds, which would make a 10 kHz tick a 1 kHz one)
                 wait = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -135,6 +193,9 @@ class McastLink:
                 if exc.errno == errno.EINTR:
                     continue
                 raise
+            if datagram in self._sent:
+                self.own_echoes += 1
+                continue
             ts = kernel_timestamp(anc)
             frame = unpack_frame(datagram, ts)
             if frame is None:
@@ -148,7 +209,7 @@ class McastLink:
         self._ids = frozenset(frame_ids)
 
     def stats(self) -> dict[str, Any]:
-        return {"bad_datagrams": self.bad_datagrams}
+        return {"bad_datagrams": self.bad_datagrams, "own_echoes": self.own_echoes}
 
     def close(self) -> None:
         self.sock.close()

@@ -39,7 +39,8 @@ _FD = struct.Struct("=IBB2x64s")  # struct canfd_frame, 72 bytes
 class SocketcanLink:
     """A frame link on one SocketCAN interface (vcan0, can0, ...)."""
 
-    def __init__(self, channel: str, fd: bool = False) -> None:
+    def __init__(self, channel: str, fd: bool = False, busy_poll_s: float = 0.0) -> None:
+        self.busy_poll_s = busy_poll_s
         if not hasattr(socket, "AF_CAN"):
             raise BusSpecError("this Python has no AF_CAN (SocketCAN needs Linux)")
         try:
@@ -86,11 +87,16 @@ class SocketcanLink:
         p.poll(1)
 
     def recv(self, timeout: float | None) -> Frame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
+        now = time.monotonic()
+        deadline = None if timeout is None else now + timeout
+        spin_until = now + (self.busy_poll_s if timeout is None
+                            else min(timeout, self.busy_poll_s))
         while True:
             try:
                 raw, anc, _, _ = self.sock.recvmsg(_FD.size, ANCILLARY_SIZE)
             except BlockingIOError:
+                if time.monotonic() < spin_until:  # busy-poll: no wake-up latency
+                    continue
                 # select, not poll: its timeout has microsecond resolution (poll rounds up to
                 # whole milliseconds, which would make a 10 kHz tick a 1 kHz one)
                 wait = None if deadline is None else max(0.0, deadline - time.monotonic())

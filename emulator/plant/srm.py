@@ -10,9 +10,12 @@ OCR error; the form below is the physical one, checked by the energy balance in 
     T_e       = sum_j 1/2 I_j^2 dL_j/dtheta
     J domega/dt = T_e - b omega - T_L,   dtheta/dt = omega
 
-An asymmetric half bridge drives each phase: the current cannot go negative (the diodes
-clamp it at zero; :func:`step` enforces it after every substep) and |u_j| <= v_dc (the
-emulator limits the command).
+An asymmetric half bridge drives each phase: the current cannot go negative and |u_j| <= v_dc
+(the emulator limits the command). The diodes are part of the model, so that every integrator
+stage sees them: in :func:`derivatives` (and the fast stepper) a phase carries I_j^+ =
+max(I_j, 0), and a phase at zero current whose voltage would drive it negative stays at zero
+(dI_j/dt = 0): it changes no flux and makes no torque. A step still clamps its result at
+zero, for the step in which a current reaches zero.
 """
 
 from __future__ import annotations
@@ -54,8 +57,9 @@ def derivatives(x: State, u: tuple[float, float, float, float], p: SrmParams) ->
         thj = phase_angle(th, k, p.n_r)
         lj = inductance(thj, p)
         dl = d_inductance(thj, p)
-        ik = x[k]
-        di.append((u[k] - p.r * ik - dl * w * ik) / lj)
+        ik = x[k] if x[k] > 0.0 else 0.0  # the diodes: no negative current
+        d = (u[k] - p.r * ik - dl * w * ik) / lj
+        di.append(0.0 if ik == 0.0 and d < 0.0 else d)  # blocked at zero
         t_e += 0.5 * ik * ik * dl
     dw = (t_e - p.b * w - u[3]) / p.j
     return di[0], di[1], di[2], dw, w
@@ -63,9 +67,8 @@ def derivatives(x: State, u: tuple[float, float, float, float], p: SrmParams) ->
 
 def step(x: State, u: tuple[float, float, float, float], p: SrmParams, dt: float,
          substeps: int) -> State:
-    """RK4 substeps with the input held; phase currents clamped at zero after each substep
-    (the bridge's diodes: a phase whose current reached zero stays there while its voltage
-    would drive it negative)."""
+    """RK4 substeps with the input held. The diode clamp acts inside :func:`derivatives`; the
+    result of a substep in which a current reached zero is clamped at zero too."""
     h = dt / substeps
     f = derivatives
     for _ in range(substeps):
@@ -91,8 +94,9 @@ def magnetic_coenergy_terms(x: State, p: SrmParams) -> float:
 def make_stepper(p: SrmParams, dt: float, substeps: int) -> Callable[
     [State, tuple[float, float, float, float]], State
 ]:
-    """A fast ``step(x, u)``: the same RK4 with diode clamp as :func:`step`, parameters bound
-    once and the derivative specialised to three phases (tests check it against step)."""
+    """A fast ``step(x, u)``: the same RK4 with the diodes in the derivative as :func:`step`,
+    parameters bound once and the derivative specialised to three phases (tests check it
+    against step)."""
     h = dt / substeps
     h2, h6 = 0.5 * h, h / 6.0
     n_r, r, ps = float(p.n_r), p.r, p.psi_s
@@ -114,8 +118,12 @@ def make_stepper(p: SrmParams, dt: float, substeps: int) -> Callable[
             c3, s3 = c2 * c1 - s2 * s1, s2 * c1 + c2 * s1
             lj = a0 - a1 * c1 - a2 * c2 - a3 * c3
             dl = d1 * s1 + d2 * s2 + d3 * s3
-            out.append((uk - r * ik - dl * w * ik) / lj)
-            te += 0.5 * ik * ik * dl
+            if ik > 0.0:
+                out.append((uk - r * ik - dl * w * ik) / lj)
+                te += 0.5 * ik * ik * dl
+            else:  # the diodes, as in derivatives(): no negative current, blocked at zero
+                d = uk / lj
+                out.append(d if d > 0.0 else 0.0)
         return out[0], out[1], out[2], (te - b * w - tl) * ij
 
     def stepper(x: State, u: tuple[float, float, float, float]) -> State:
