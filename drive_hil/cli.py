@@ -7,6 +7,7 @@ they fail, 2 for a usage or configuration error (one clear line, no traceback).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -16,7 +17,10 @@ EPILOG = "Exit status: 0 pass, 1 fail, 2 usage or configuration error."
 
 
 def _common(p: argparse.ArgumentParser, out_default: str = "runs/latest") -> None:
-    p.add_argument("scenario", help="scenario TOML file (see scenarios/)")
+    p.add_argument("scenario", help="scenario TOML file, or the name of a packaged scenario "
+                   "(drive-hil scenarios lists them)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
+                   help="run.mode of the scenario (the same as --set run.mode=...)")
     p.add_argument("--bus", default="auto",
                    help="bus spec INTERFACE:CHANNEL[,key=value...], e.g. socketcan:vcan0, "
                         "udp_multicast:239.74.163.2; 'auto' (default) picks socketcan:vcan0 "
@@ -34,7 +38,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="Hardware-in-the-loop electric-drive emulator over CAN.",
         epilog=EPILOG,
     )
+    from drive_hil import __version__
+
+    ap.add_argument("--version", action="version", version=f"drive-hil {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sub.add_parser("scenarios", help="list the packaged scenarios",
+                   description="List the scenarios shipped with drive-hil, usable by name "
+                   "from any folder (drive-hil run pmsm_seed).", epilog=EPILOG)
 
     p = sub.add_parser("run", help="run a scenario: emulator and controller as two processes",
                        description="Start the emulator and the controller as two OS processes "
@@ -45,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wall-timeout", type=float, default=600.0, metavar="S",
                    help="kill both processes after S seconds of wall time (default 600)")
     p.add_argument("--quiet", action="store_true", help="print only the verdict line")
+    p.add_argument("--json", action="store_true",
+                   help="print report.json on stdout instead of the summary (for CI)")
 
     p = sub.add_parser("emulator", help="run the plant emulator node alone",
                        description="Run the emulator node alone, e.g. against a foreign "
@@ -138,6 +151,12 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
         ok = sum(1 for r in rows if r.get("passed"))
         print(f"drive-hil: sweep {ok}/{len(rows)} passed -> {Path(args.out) / 'summary.md'}")
         return 0 if ok == len(rows) else 1
+    if args.command == "scenarios":
+        from drive_hil.scenario import load_scenario, packaged_scenarios
+
+        for name, path in packaged_scenarios().items():
+            print(f"{name:<16} {load_scenario(path).description}")
+        return 0
     if args.command == "vcan":
         from drive_hil.host.vcan import vcan_down, vcan_up
 
@@ -157,6 +176,8 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     from drive_hil.scenario import load_scenario
     from drive_hil.wire.bus import parse_spec
 
+    if args.mode is not None:  # --mode is --set run.mode=..., passed on to the node processes
+        args.sets = [*args.sets, f'run.mode="{args.mode}"']
     sc = load_scenario(args.scenario, args.sets)
     spec = parse_spec(args.bus)
     out = Path(args.out)
@@ -172,7 +193,10 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
         return runner.reexec_in_namespace(rest)
     report = runner.run_scenario(sc, spec, out, args.sets, args.lan, not args.no_plots,
                                  sys.stderr.isatty(), args.wall_timeout)
-    _print_summary(report, out, args.quiet)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        _print_summary(report, out, args.quiet)
     return int(report.get("exit_status", 0 if report.get("passed") else 1))
 
 

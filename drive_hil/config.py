@@ -238,6 +238,8 @@ class Scenario:
     timing: TimingConfig = field(default_factory=TimingConfig)
     faults: tuple[FaultConfig, ...] = ()
     source: str = field(default="", metadata={"internal": True})
+    #: the --set overrides applied to the file, in order
+    overrides: tuple[str, ...] = field(default=(), metadata={"internal": True})
 
     @property
     def cycles(self) -> int:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -64,6 +67,42 @@ def estimates(sc: Scenario, series: dict[str, list[float]],
               trace: dict[str, np.ndarray]) -> dict[str, Any]:
     """report.json "estimates": the motor kind's comparison of published estimates to truth."""
     return motors.get(sc.motor.kind).estimates(sc, series, trace)
+
+
+def _sha256(path: str | Path) -> str | None:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def provenance(sc: Scenario) -> dict[str, Any]:
+    """What a run was, so that it can be repeated: drive-hil's version, the SHA-256 of the DBC
+    and of the scenario file, the overrides applied, and the resolved motor, inverter and
+    sensor parameters."""
+    from drive_hil import __version__
+    from drive_hil.wire.protocol import Protocol, default_dbc_path
+
+    p = Protocol(sc.run.axis)
+    model = sc.controller_model()
+    return {
+        "drive_hil_version": __version__,
+        "dbc_sha256": _sha256(default_dbc_path()),
+        "scenario_sha256": _sha256(sc.source) if sc.source else None,
+        "overrides": list(sc.overrides),
+        "motor": {"kind": sc.motor.kind, **dataclasses.asdict(sc.motor.params)},
+        "controller_model": (dataclasses.asdict(model) if dataclasses.is_dataclass(model)
+                             and not isinstance(model, type) else None),
+        "inverter": {"v_dc": sc.plant.v_dc, "max_current_a": sc.plant.max_current_a,
+                     "max_speed_rpm": sc.plant.max_speed_rpm},
+        "sensors": {"encoder_counts_per_turn": p.encoder_counts,
+                    "encoder_resolution_rad": p.angle_resolution,
+                    "angle": "mechanical, truncated to the last full count",
+                    "current_resolution_a": float(
+                        p.currents.message.get_signal_by_name("Current_a").scale)},
+        "timing": {"mode": sc.run.mode, "control_period_s": sc.run.control_period_s,
+                   "status_period_s": sc.run.status_period_s, "substeps": sc.plant.substeps},
+    }
 
 
 def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None) -> list[str]:
@@ -145,6 +184,7 @@ def build_report(
     return {
         "scenario": sc.name,
         "scenario_file": sc.source,
+        "provenance": provenance(sc),
         "description": sc.description,
         "motor": sc.motor.kind,
         "mode": sc.run.mode,

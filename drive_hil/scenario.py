@@ -10,6 +10,7 @@ is not valid TOML is taken as a string (``--set load.kind=step``).
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import tomllib
 import types
@@ -128,19 +129,43 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     return data
 
 
+def packaged_scenarios() -> dict[str, Path]:
+    """The scenarios shipped inside the package, by name (the repository's scenarios/)."""
+    folder = Path(str(importlib.resources.files("drive_hil") / "data" / "scenarios"))
+    return {p.stem: p for p in sorted(folder.glob("*.toml"))}
+
+
+def resolve_scenario(name_or_path: str | Path) -> Path:
+    """A scenario file: the path if it exists, else the packaged scenario of that name
+    (``pmsm_seed`` or ``pmsm_seed.toml``), from any folder."""
+    p = Path(name_or_path)
+    if p.exists():
+        return p
+    packaged = packaged_scenarios()
+    stem = p.name[:-5] if p.name.endswith(".toml") else p.name
+    if p.parent in (Path("."), Path("scenarios")) and stem in packaged:
+        return packaged[stem]
+    raise ConfigError(f"no scenario file {str(name_or_path)!r} and no packaged scenario of "
+                      f"that name; packaged: {', '.join(packaged)}")
+
+
 def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
-    p = Path(path)
+    p = resolve_scenario(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read scenario {p}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"scenario {p} is not UTF-8 text: {exc.reason} at byte "
+                          f"{exc.start}") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"scenario {p} is not valid TOML: {exc}") from exc
     data.setdefault("name", p.stem)
     apply_overrides(data, overrides or [])
-    return dataclasses.replace(scenario_from_dict(data), source=str(p))
+    return dataclasses.replace(scenario_from_dict(data), source=str(p),
+                               overrides=tuple(overrides or ()))
 
 
 def scenario_from_dict(data: dict[str, Any]) -> Scenario:

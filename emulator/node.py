@@ -515,6 +515,7 @@ class EmulatorNode:
                 n_done = k
                 break
             x = self._advance(x, u, t, step)
+            self.cycle = k + 1  # periods recorded: an interruption from here keeps k + 1
             if bar is not None and k & 255 == 0:
                 bar.update(256 if k else 1)
         if bar is not None:
@@ -632,6 +633,7 @@ class EmulatorNode:
             t_prev = (k - 1) * dt
             self.sim_time = t_prev
             x = self._advance(x, u, t_prev, step)
+            self.cycle = k  # periods recorded
             t = k * dt
             self.sim_time = t
             if k == n:

@@ -64,7 +64,7 @@ def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
     bad.write_text("[run\nmode = ")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_scenario(bad)
-    with pytest.raises(ConfigError, match="cannot read scenario"):
+    with pytest.raises(ConfigError, match=r"no scenario file .*missing\.toml"):
         load_scenario(tmp_path / "missing.toml")
 
 

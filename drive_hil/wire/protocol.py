@@ -12,6 +12,7 @@ CAN IDs carry the node id (axis 0..7) in their three lowest bits: the DBC lists 
 from __future__ import annotations
 
 import enum
+import importlib.resources
 import math
 import os
 from collections.abc import Callable
@@ -42,10 +43,12 @@ E2E_SIGNALS = ("E2E_CRC", "E2E_Counter")
 
 
 def default_dbc_path() -> Path:
+    """``DRIVE_HIL_DBC`` where set, else the DBC shipped inside the package (the repository's
+    dbc/drive.dbc), found with importlib.resources wherever drive-hil is installed."""
     env = os.environ.get("DRIVE_HIL_DBC")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "dbc" / "drive.dbc"
+    return Path(str(importlib.resources.files("drive_hil") / "data" / "dbc" / "drive.dbc"))
 
 
 @cache
