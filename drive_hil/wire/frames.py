@@ -7,6 +7,7 @@ python-can bus (``can.BusABC``: configuration, every interface, logging stay pyt
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 import time
@@ -16,7 +17,7 @@ from typing import Any, Protocol
 import can
 
 __all__ = ["FLAG_ERROR", "FLAG_EXTENDED", "FLAG_FD", "FLAG_REMOTE", "BusLink", "Frame",
-           "FrameLink", "SentFrames", "as_link", "frame_of"]
+           "FrameLink", "SentFrames", "SocketReceiver", "as_link", "frame_of"]
 
 #: (timestamp [s], CAN ID, payload, flags)
 Frame = tuple[float, int, bytes, int]
@@ -105,6 +106,48 @@ def kernel_timestamp(ancillary: list[tuple[int, int, bytes]]) -> float:
             sec, ns = _TIMESPEC.unpack_from(payload)
             return float(sec + ns * 1e-9)
     return time.time()
+
+
+class SocketReceiver:
+    """Receiving from a non-blocking socket within a timeout, for the lean links: a busy-poll
+    for up to ``busy_poll_s`` (no wake-up latency), then ``select`` (microsecond timeout; poll
+    rounds up to whole milliseconds, which would make a 10 kHz tick a 1 kHz one)."""
+
+    __slots__ = ("_rd", "busy_poll_s", "deadline", "size", "sock", "spin_until", "tried")
+
+    def __init__(self, sock: socket.socket, size: int, busy_poll_s: float = 0.0) -> None:
+        self.sock, self.size, self.busy_poll_s = sock, size, busy_poll_s
+        self._rd = (sock,)
+        self.deadline: float | None = None
+        self.spin_until = 0.0
+        self.tried = False
+
+    def start(self, timeout: float | None) -> None:
+        now = time.monotonic()
+        self.deadline = None if timeout is None else now + timeout
+        self.spin_until = now + (self.busy_poll_s if timeout is None
+                                 else min(timeout, self.busy_poll_s))
+        self.tried = False
+
+    def next(self) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
+        """The next datagram or frame and its ancillary data; None once the timeout passed
+        (a call after the deadline still takes what is waiting the first time)."""
+        if self.tried and self.deadline is not None and time.monotonic() >= self.deadline:
+            return None
+        self.tried = True
+        while True:
+            try:
+                data, anc, _, _ = self.sock.recvmsg(self.size, ANCILLARY_SIZE)
+                return data, anc
+            except BlockingIOError:
+                if time.monotonic() < self.spin_until:
+                    continue
+                wait = (None if self.deadline is None
+                        else max(0.0, self.deadline - time.monotonic()))
+                if wait == 0.0 or not select.select(self._rd, (), (), wait)[0]:
+                    return None
+            except InterruptedError:
+                continue
 
 
 def frame_of(msg: can.Message) -> Frame:

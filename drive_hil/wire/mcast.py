@@ -14,8 +14,6 @@ frames only (python-can peers of axis n open the group with ``port=43113 + n``).
 
 from __future__ import annotations
 
-import errno
-import select
 import socket
 import struct
 import time
@@ -26,13 +24,13 @@ import msgpack
 
 from drive_hil.errors import BusSpecError
 from drive_hil.wire.frames import (
-    ANCILLARY_SIZE,
     FLAG_ERROR,
     FLAG_EXTENDED,
     FLAG_FD,
     FLAG_REMOTE,
     SO_TIMESTAMPNS,
     Frame,
+    SocketReceiver,
     kernel_timestamp,
 )
 
@@ -159,7 +157,7 @@ class McastLink:
             raise BusSpecError(f"cannot open udp_multicast {group} port {port}: {exc}") from exc
         self.sock = sock
         self._dest = (group, port)
-        self._rd = (sock,)
+        self._rx = SocketReceiver(sock, 4096, busy_poll_s)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -173,37 +171,19 @@ class McastLink:
         self.sock.sendto(datagram, self._dest)
 
     def recv(self, timeout: float | None) -> Frame | None:
-        now = time.monotonic()
-        deadline = None if timeout is None else now + timeout
-        spin_until = now + (self.busy_poll_s if timeout is None
-                            else min(timeout, self.busy_poll_s))
-        while True:
-            try:
-                datagram, anc, _, _ = self.sock.recvmsg(4096, ANCILLARY_SIZE)
-            except BlockingIOError:
-                if time.monotonic() < spin_until:  # busy-poll: no wake-up latency
-                    continue
-                # select, not poll: its timeout has microsecond resolution (poll rounds up to
-                # whole milliseconds, which would make a 10 kHz tick a 1 kHz one)
-                wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-                if wait == 0.0 or not select.select(self._rd, (), (), wait)[0]:
-                    return None
-                continue
-            except OSError as exc:
-                if exc.errno == errno.EINTR:
-                    continue
-                raise
+        rx = self._rx
+        rx.start(timeout)
+        while (got := rx.next()) is not None:
+            datagram, anc = got
             if datagram in self._sent:
                 self.own_echoes += 1
                 continue
-            ts = kernel_timestamp(anc)
-            frame = unpack_frame(datagram, ts)
+            frame = unpack_frame(datagram, kernel_timestamp(anc))
             if frame is None:
                 self.bad_datagrams += 1
             elif self._ids is None or (frame[1] in self._ids and not frame[3] & FLAG_EXTENDED):
                 return frame
-            if deadline is not None and time.monotonic() >= deadline:
-                return None
+        return None
 
     def set_filters(self, frame_ids: Iterable[int]) -> None:
         self._ids = frozenset(frame_ids)

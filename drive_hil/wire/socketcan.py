@@ -17,13 +17,13 @@ from typing import Any
 
 from drive_hil.errors import BusSpecError
 from drive_hil.wire.frames import (
-    ANCILLARY_SIZE,
     FLAG_ERROR,
     FLAG_EXTENDED,
     FLAG_FD,
     FLAG_REMOTE,
     SO_TIMESTAMPNS,
     Frame,
+    SocketReceiver,
     kernel_timestamp,
 )
 
@@ -58,7 +58,7 @@ class SocketcanLink:
             raise BusSpecError(f"cannot open socketcan {channel}: {exc}") from exc
         self.channel, self.fd, self.sock = channel, fd, sock
         self.bad_frames = 0
-        self._rd = (sock,)
+        self._rx = SocketReceiver(sock, _FD.size, busy_poll_s)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -87,27 +87,10 @@ class SocketcanLink:
         p.poll(1)
 
     def recv(self, timeout: float | None) -> Frame | None:
-        now = time.monotonic()
-        deadline = None if timeout is None else now + timeout
-        spin_until = now + (self.busy_poll_s if timeout is None
-                            else min(timeout, self.busy_poll_s))
-        while True:
-            try:
-                raw, anc, _, _ = self.sock.recvmsg(_FD.size, ANCILLARY_SIZE)
-            except BlockingIOError:
-                if time.monotonic() < spin_until:  # busy-poll: no wake-up latency
-                    continue
-                # select, not poll: its timeout has microsecond resolution (poll rounds up to
-                # whole milliseconds, which would make a 10 kHz tick a 1 kHz one)
-                wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-                if wait == 0.0 or not select.select(self._rd, (), (), wait)[0]:
-                    return None
-                continue
-            except OSError as exc:
-                if exc.errno == errno.EINTR:
-                    continue
-                raise
-            ts = kernel_timestamp(anc)
+        rx = self._rx
+        rx.start(timeout)
+        while (got := rx.next()) is not None:
+            raw, anc = got
             if len(raw) == _CLASSIC.size:
                 can_id, n, data = _CLASSIC.unpack(raw)
                 flags = 0
@@ -123,7 +106,8 @@ class SocketcanLink:
                 flags |= FLAG_REMOTE
             if can_id & CAN_ERR_FLAG:
                 flags |= FLAG_ERROR
-            return ts, can_id & CAN_EFF_MASK, data[:n], flags
+            return kernel_timestamp(anc), can_id & CAN_EFF_MASK, data[:n], flags
+        return None
 
     def set_filters(self, frame_ids: Iterable[int]) -> None:
         ids = sorted(set(frame_ids))
