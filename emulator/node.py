@@ -583,6 +583,8 @@ class EmulatorNode:
         # frames carry wall-clock stamps (the kernel's where the link has them): the offset
         # puts them on this clock, so a command's lateness is its arrival against its deadline
         wall_to_clock = clock.now_ns() - round(clock.wall_s() * 1e9)
+        # a sample published later than this after its tick is the emulator's lateness
+        late_publication_ns = period_ns // 2
         for k in range(1, n + 1):
             self.cycle = k - 1
             due += period_ns
@@ -613,9 +615,12 @@ class EmulatorNode:
                     continue
                 sent_ns = sent[answered % modulo]
                 self.latency.add(rx_ns - sent_ns)
-                # after its deadline, tick j+1, or (when the emulator published sample j late)
-                # more than a period after the sample: the controller's lateness, not ours
-                if rx_ns > max(t0 + (answered + 1) * period_ns, sent_ns + period_ns):
+                # the answer to j is due at tick j+1; when the emulator published sample j more
+                # than half a period late (its miss, below), a period after the publication
+                published_late = sent_ns - (t0 + answered * period_ns)
+                due_ns = t0 + (answered + 1) * period_ns + (
+                    published_late if published_late > late_publication_ns else 0)
+                if rx_ns > due_ns:
                     self.counts["late"] += 1
                 if answered > newest or newest_cmd is None:
                     newest, newest_cmd = answered, cmd
@@ -640,7 +645,7 @@ class EmulatorNode:
                 break
             # the command for k..k+1: the newest valid one (zero-order hold otherwise)
             if newest != k - 1:  # sample k-1 not answered by its deadline: whose fault?
-                if sent[(k - 1) % modulo] > t0 + (k - 1) * period_ns + period_ns // 2:
+                if sent[(k - 1) % modulo] > t0 + (k - 1) * period_ns + late_publication_ns:
                     self.counts["emulator_misses"] += 1  # we published it late
                 else:
                     self.counts["misses"] += 1

@@ -73,10 +73,11 @@ def test_silence_latches_the_safe_state_and_a_reset_frame_leaves_it(tmp_path: Pa
     r, rep = _run_silence(tmp_path, fault, 1.5)
     assert rep["cycles"] == 3000, r.stdout + r.stderr
     ev = rep["events"]
-    # the watchdog (40 periods of 0.5 ms) fired as soon as the silence began, or a host stall
-    # tripped it a little earlier (a verdict that does not depend on the host's load)
+    # the watchdog (40 periods of 0.5 ms) fired during the silence (when exactly depends on
+    # how far the controller lags the emulator: its silence is in its own simulated time),
+    # or a host stall tripped it a little earlier: a verdict that does not depend on load
     hits = [i for i, e in enumerate(ev) if e["event"] == "safe_state"
-            and e["at_s"] <= 0.6 + 0.020 + 0.0015]
+            and e["at_s"] <= 0.7 + 0.020 + 0.0015]
     assert hits, ev
     safe = ev[hits[-1]]
     assert safe["fault"] == "COMMAND_TIMEOUT"
@@ -133,7 +134,8 @@ def test_kill_controller_in_realtime_reaches_safe_state_in_watchdog_time(tmp_pat
     final = [e for e in rep["events"] if e["event"] == "safe_state"][-1]
     assert final["fault"] == "COMMAND_TIMEOUT"
     t, last = final["at_s"], final["last_command_s"]
-    assert 1.0 < last < t <= last + (40 + 1) * 5e-4 + 1e-9
+    # (when the kill lands in simulated time depends on how fast the processes started)
+    assert 0.0 < last < t <= last + (40 + 1) * 5e-4 + 1e-9
 
 
 def test_kill_emulator_the_controller_stops_and_run_fails_clearly(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ python-can bus (``can.BusABC``: configuration, every interface, logging stay pyt
 
 from __future__ import annotations
 
+import contextlib
 import select
 import socket
 import struct
@@ -106,6 +107,21 @@ def kernel_timestamp(ancillary: list[tuple[int, int, bytes]]) -> float:
             sec, ns = _TIMESPEC.unpack_from(payload)
             return float(sec + ns * 1e-9)
     return time.time()
+
+
+RECEIVE_BUFFER = 8 << 20
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux
+
+
+def large_receive_buffer(sock: socket.socket) -> None:
+    """A receive buffer that holds seconds of frames: a node the host stops for tens of
+    milliseconds must find its frames queued, not dropped by the kernel (the default 208 KiB
+    hold about 270 datagrams). SO_RCVBUFFORCE passes the system limit where permitted."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, RECEIVE_BUFFER)
+    except OSError:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
 
 
 class SocketReceiver:

@@ -32,6 +32,7 @@ from drive_hil.wire.frames import (
     Frame,
     SocketReceiver,
     kernel_timestamp,
+    large_receive_buffer,
 )
 
 DEFAULT_PORT = 43113  # python-can's udp_multicast default
@@ -148,6 +149,7 @@ class McastLink:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            large_receive_buffer(sock)
             sock.bind(("", port))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
                             socket.inet_aton(group) + struct.pack("@I", socket.INADDR_ANY))

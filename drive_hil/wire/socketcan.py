@@ -25,6 +25,7 @@ from drive_hil.wire.frames import (
     Frame,
     SocketReceiver,
     kernel_timestamp,
+    large_receive_buffer,
 )
 
 CAN_EFF_FLAG = 0x80000000
@@ -51,6 +52,7 @@ class SocketcanLink:
             if fd:
                 sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FD_FRAMES, 1)
             sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            large_receive_buffer(sock)
             sock.bind((channel,))
             sock.setblocking(False)
         except OSError as exc:
