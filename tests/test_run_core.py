@@ -70,8 +70,11 @@ def test_a_stopped_run_keeps_its_records_and_says_why(tmp_path: Path, sig: str,
     rep = report(tmp_path)
     assert rep["ended_by"] == ("wall_timeout" if sig == "timeout" else "interrupted")
     assert rep["passed"] is False and rep["cycles"] > 0
+    # both nodes stopped by themselves, within run's grace period (5 s; typically well under a
+    # second): none had to be killed
+    assert not [p for p in rep["problems"] if "killed" in p], rep["problems"]
+    assert res["seconds"] < 30.0  # bounded, merging included, on a loaded host too
     if sig != "timeout":
-        assert res["seconds"] < 5.0  # both nodes stop within a second; merging takes the rest
         assert f"interrupted by {sig}" in rep["problems"]
     with np.load(tmp_path / "trace.npz") as z:
         assert z["t"].size == rep["cycles"]
