@@ -148,29 +148,6 @@ def read_trace_spool(path: Path) -> dict[str, np.ndarray]:
     return {k: arr[:, i].copy() for i, k in enumerate(names)}
 
 
-def write_log(frames: Any, path: Path, channel: int | str = 1) -> int:
-    """Write recorded frames (an array of :data:`FRAME_DTYPE` or (ts, id, data, is_rx)
-    tuples) with python-can's writer for the extension, sorted by time."""
-    if isinstance(frames, np.ndarray):
-        rows = frames[np.argsort(frames["ts"], kind="stable")]
-        it = ((float(r["ts"]), int(r["id"]), bytes(r["data"])[: int(r["len"])],
-               bool(r["flags"] & RX), bool(r["flags"] & FD)) for r in rows)
-    else:
-        it = ((ts, fid, data, is_rx, len(data) > 8)
-              for ts, fid, data, is_rx in sorted(frames, key=lambda f: f[0]))
-    n = 0
-    try:
-        with can.Logger(str(path)) as logger:
-            for ts, fid, data, is_rx, fd in it:
-                logger.on_message_received(can.Message(
-                    timestamp=ts, arbitration_id=fid, data=data, is_extended_id=False,
-                    is_rx=is_rx, channel=channel, is_fd=fd, bitrate_switch=fd))
-                n += 1
-    except OSError as exc:
-        raise _io_error(path, exc) from exc
-    return n
-
-
 def finalize(out: Path, log_file: str, channel: int | str = 1, chunk: int = 1 << 16) -> int:
     """Turn the spools of ``out`` into ``log_file`` and ``trace.npz`` and remove them; returns
     the frames written. Chunks of ``chunk`` frames are sorted by time with a carry of the last

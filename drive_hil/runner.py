@@ -42,7 +42,6 @@ from drive_hil.records import (
     finalize,
     has_spools,
     remove_outputs,
-    write_log,
 )
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
 from drive_hil.wire.protocol import Protocol
@@ -409,4 +408,4 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 __all__ = ["Interrupted", "run_controller_process", "run_emulator_process", "run_scenario",
-           "write_json", "write_log"]
+           "write_json"]

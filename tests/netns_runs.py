@@ -18,9 +18,9 @@ GROUP, PORT = "239.74.163.2", 43113
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def drive_hil(out: Path, *sets: str, duration: float = 0.3,
-              wall_timeout: float = 600.0) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-m", "drive_hil.cli", "run", "scenarios/pmsm_seed.toml", "--out",
+def drive_hil(out: Path, *sets: str, duration: float = 0.3, wall_timeout: float = 600.0,
+              scenario: str = "pmsm_seed") -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", "drive_hil.cli", "run", f"scenarios/{scenario}.toml", "--out",
            str(out), "--no-plots", "--quiet", "--set", f"run.duration_s={duration}",
            "--wall-timeout", str(wall_timeout)]
     for s in sets:
@@ -77,15 +77,24 @@ def garbage(out: Path) -> dict[str, object]:
 def logger(out: Path) -> dict[str, object]:
     """python-can's own can.logger on the run's group, beside a run."""
     log = out / "logger.asc"
-    lg = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "udp_multicast", "-c",
-                           GROUP, "-f", str(log)], cwd=ROOT, stdout=subprocess.DEVNULL,
+    lg = subprocess.Popen([sys.executable, "-u", "-m", "can.logger", "-i", "udp_multicast",
+                           "-c", GROUP, "-f", str(log)], cwd=ROOT, stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE)
-    time.sleep(1.5)  # the logger joins the group
-    run = drive_hil(out / "run", duration=0.2)
+    assert lg.stdout is not None
+    # the logger prints this once its socket has joined the group (however slow it starts)
+    for line in lg.stdout:
+        if line.startswith(b"Connected to"):
+            break
+    # real time at 1 kHz: a pace python-can's logger keeps up with on a busy host too (its
+    # socket keeps the kernel's default buffer; a lockstep run outpaces it when the host is
+    # loaded, and the kernel drops what it cannot hold)
+    run = drive_hil(out / "run", "run.control_period_s=1e-3", "criteria.miss_rate=1",
+                    "plant.max_current_a=1000", "criteria.safe_state_allowed=true",
+                    duration=1.0, scenario="pmsm_realtime")
     run.communicate(timeout=120)
     time.sleep(0.5)
     lg.send_signal(signal.SIGINT)
-    _, err = lg.communicate(timeout=30)
+    _, err = lg.communicate(timeout=60)
     lines = [ln for ln in log.read_text().splitlines() if " Rx " in ln or " Tx " in ln]
     return {"exit": run.returncode, "logger_frames": len(lines), "logger_err": err.decode()}
 

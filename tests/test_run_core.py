@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -52,9 +53,17 @@ def test_garbage_datagrams_are_counted_and_the_run_passes(tmp_path: Path) -> Non
 @needs_netns
 def test_python_can_logger_on_the_group_records_every_frame(tmp_path: Path) -> None:
     res = inside("logger", tmp_path)
-    assert res["exit"] == 0
-    # the emulator's log holds every frame on the bus (its own and the controller's)
-    assert res["logger_frames"] == blf_frames(tmp_path / "run" / "frames.blf") > 2000
+    assert res["exit"] in (0, 1)  # the verdict of a short real-time run is not the point
+    # every frame of the emulator's log (its own and the controller's) is in the logger's; the
+    # logger may also hold the controller's last answers, sent after the emulator had closed
+    def frames(reader: Any) -> Counter[tuple[int, bytes]]:
+        return Counter((m.arbitration_id, bytes(m.data)) for m in reader)
+
+    ours = frames(can.BLFReader(str(tmp_path / "run" / "frames.blf")))
+    theirs = frames(can.ASCReader(str(tmp_path / "logger.asc")))
+    assert sum(ours.values()) > 2500 and not ours - theirs
+    controller_ids = {0x100, 0x110, 0x300}
+    assert {fid for fid, _ in theirs - ours} <= controller_ids
 
 
 @pytest.mark.netns
