@@ -47,8 +47,8 @@ def repeat(fn: Callable[[], float], reps: int) -> dict[str, float]:
 
 
 def plant_pmsm_us(periods: int) -> float:
+    from drive_hil.emulator.plant import pmsm
     from drive_hil.models.pmsm import PmsmParams
-    from emulator.plant import pmsm
 
     step = pmsm.make_stepper(PmsmParams(), 1e-4, 2)
     x: pmsm.State = (0.0, 0.0, 0.0, 0.0)
@@ -61,7 +61,7 @@ def plant_pmsm_us(periods: int) -> float:
 
 def plant_srm_us(periods: int) -> float:
     """CPU time per 0.1 ms control period with 2 substeps."""
-    from emulator.plant import srm
+    from drive_hil.emulator.plant import srm
 
     stepper = srm.make_stepper(srm.SrmParams(), 1e-4, 2)
     x: srm.State = (10.0, 2.0, 0.0, 20.0, 0.3)
@@ -77,12 +77,12 @@ def srm_law_us(law: str, periods: int) -> float:
     adaptive update law, closed around the plant on the trapezoid, the plant not counted."""
     import math
 
-    from controller.laws.srm import SrmControl, SrmGains
-    from controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
-    from controller.references import SpeedReference
     from drive_hil.config import ReferenceConfig
+    from drive_hil.controller.laws.srm import SrmControl, SrmGains
+    from drive_hil.controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
+    from drive_hil.controller.references import SpeedReference
+    from drive_hil.emulator.plant import srm
     from drive_hil.models.srm import SrmModel
-    from emulator.plant import srm
 
     p = srm.SrmParams()
     m = SrmModel.of(p).perturbed(0.2)  # the sweeps' controller.model_error
@@ -120,7 +120,7 @@ def gem_pmsm_us(periods: int) -> float | None:
         import gym_electric_motor as gem
     except ImportError:
         return None
-    from emulator.plant.pmsm import PmsmParams
+    from drive_hil.emulator.plant.pmsm import PmsmParams
 
     p = PmsmParams()
     env = gem.make("Cont-CC-PMSM-v0", tau=1e-4, visualization=(),

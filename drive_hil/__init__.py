@@ -5,7 +5,8 @@ Layers, imports going down only (docs/architecture.md):
 - the wire contract, :mod:`drive_hil.wire` (DBC codecs, E2E, buses, frame links, transforms),
   with the neutral motor models both peers may share (:mod:`drive_hil.models`), the settings
   schema (:mod:`drive_hil.config`), fault kinds (:mod:`drive_hil.faults`) and timing;
-- the nodes, the top-level packages ``emulator`` and ``controller``;
+- the nodes, :mod:`drive_hil.emulator` and :mod:`drive_hil.controller` (the repository's
+  top-level `emulator/` and `controller/` link to them);
 - orchestration: the motor registry (:mod:`drive_hil.motors`), scenarios, runner, report,
   plots, sweep and the command line; machine set-up (:mod:`drive_hil.host`) and offline
   analysis (:mod:`drive_hil.analysis`) beside it.

@@ -149,7 +149,7 @@ class EstimateConfig:
     psi_m0: float | None = None
     t_load0: float = 0.0
     #: MRAS PI gains on v' b (eq. 15); absent: the defaults of
-    #: controller.laws.pmsm_mras.MrasGains, with their reasoning
+    #: drive_hil.controller.laws.pmsm_mras.MrasGains, with their reasoning
     k_tp: float | None = field(default=None, metadata=_nonneg())
     k_ti: float | None = field(default=None, metadata=_nonneg())
     #: current observer pole shift and the PI gains of eqs. 20-21; absent: ObserverGains'

@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from controller.references import SpeedReference
 from drive_hil import motors
 from drive_hil.config import Scenario
+from drive_hil.controller.references import SpeedReference
 from drive_hil.units import RPM
 
 

@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.references import RPM
 from drive_hil.config import Scenario
+from drive_hil.controller.references import RPM
 from drive_hil.report import tracking
 
 from .helpers import run_nodes

@@ -9,6 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from drive_hil.emulator.inverter import limit_star_voltage
+from drive_hil.emulator.plant import pmsm
 from drive_hil.wire.transforms import (
     abc_to_dq,
     clarke,
@@ -17,8 +19,6 @@ from drive_hil.wire.transforms import (
     inverse_park,
     park,
 )
-from emulator.inverter import limit_star_voltage
-from emulator.plant import pmsm
 
 P = pmsm.PmsmParams()
 finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False)

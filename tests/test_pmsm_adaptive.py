@@ -8,14 +8,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.laws.pmsm_mras import (
+from drive_hil.config import Scenario
+from drive_hil.controller.laws.pmsm_mras import (
     FluxResistanceEstimator,
     ObserverGains,
     error_matrix,
     lyapunov_p,
 )
-from controller.stages.pmsm import PmsmStage
-from drive_hil.config import Scenario
+from drive_hil.controller.stages.pmsm import PmsmStage
 from drive_hil.report import estimates, tracking
 from drive_hil.scenario import load_scenario
 

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.laws.srm import shares
-from controller.laws.srm_adaptive import (
+from drive_hil.controller.laws.srm import shares
+from drive_hil.controller.laws.srm_adaptive import (
     LAWS,
     SrmAdaptive,
     StepTerms,
@@ -22,10 +22,10 @@ from controller.laws.srm_adaptive import (
     regressor,
     true_parameters,
 )
+from drive_hil.emulator.plant import srm
 from drive_hil.models.srm import SrmModel
 from drive_hil.report import estimates as report_estimates
 from drive_hil.report import torque_ripple, tracking
-from emulator.plant import srm
 
 from .helpers import run_nodes
 

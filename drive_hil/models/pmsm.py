@@ -1,9 +1,9 @@
 """The PMSM both peers may know: its parameters (seed 001, Kim, Baik, Joo, Youn, KAIST) and
 the estimates its adaptive controller publishes.
 
-The plant (``emulator.plant.pmsm``) integrates these parameters; a model-based controller
-(``controller.laws.pmsm_iol``) takes the same dataclass as its model of the machine. Neither
-peer imports the other: both import this.
+The plant (``drive_hil.emulator.plant.pmsm``) integrates these parameters; a model-based
+controller (``drive_hil.controller.laws.pmsm_iol``) takes the same dataclass as its model of
+the machine. Neither peer imports the other: both import this.
 """
 
 from __future__ import annotations

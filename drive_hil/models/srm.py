@@ -2,8 +2,8 @@
 its parameters, phase geometry, the controller's fundamental model (section 3.2) and the
 estimates its adaptive controller publishes.
 
-The plant (``emulator.plant.srm``) integrates :class:`SrmParams`; the controller's laws work
-on :class:`SrmModel`. Neither peer imports the other: both import this.
+The plant (``drive_hil.emulator.plant.srm``) integrates :class:`SrmParams`; the controller's
+laws work on :class:`SrmModel`. Neither peer imports the other: both import this.
 """
 
 from __future__ import annotations

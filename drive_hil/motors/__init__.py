@@ -21,8 +21,8 @@ from drive_hil.motors.base import MotorKind, table_of
 from drive_hil.wire.frames import FrameLink
 
 if TYPE_CHECKING:
-    from controller.node import ControllerNode
-    from emulator.node import EmulatorNode
+    from drive_hil.controller.node import ControllerNode
+    from drive_hil.emulator.node import EmulatorNode
 
 __all__ = ["MotorKind", "controller_node", "emulator_node", "get", "names", "register",
            "table_of", "unregister"]
@@ -71,7 +71,7 @@ def get(name: str) -> MotorKind:
 def emulator_node(sc: Scenario, bus: can.BusABC | FrameLink, plant: Any = None,
                   **kwargs: Any) -> EmulatorNode:
     """The emulator node of ``sc`` on ``bus``, with its motor kind's plant adapter."""
-    from emulator.node import EmulatorNode
+    from drive_hil.emulator.node import EmulatorNode
 
     if plant is None:
         plant = get(sc.motor.kind).plant(sc)
@@ -81,6 +81,6 @@ def emulator_node(sc: Scenario, bus: can.BusABC | FrameLink, plant: Any = None,
 def controller_node(sc: Scenario, bus: can.BusABC | FrameLink,
                     **kwargs: Any) -> ControllerNode:
     """drive-hil's controller node of ``sc`` on ``bus``, with its motor kind's control stage."""
-    from controller.node import ControllerNode
+    from drive_hil.controller.node import ControllerNode
 
     return ControllerNode(sc, bus, stage=get(sc.motor.kind).stage(sc), **kwargs)

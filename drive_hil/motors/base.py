@@ -34,8 +34,8 @@ def _no_check(sc: Scenario) -> None:
 @dataclass(frozen=True)
 class MotorKind:
     """One motor kind. ``plant(sc)`` builds the emulator's plant adapter
-    (:class:`emulator.adapters.PlantAdapter`), ``stage(sc)`` the controller's control stage
-    (:class:`controller.stages.ControlStage`)."""
+    (:class:`drive_hil.emulator.adapters.PlantAdapter`), ``stage(sc)`` the controller's control
+    stage (:class:`drive_hil.controller.stages.ControlStage`)."""
 
     name: str
     description: str

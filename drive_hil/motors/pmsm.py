@@ -7,12 +7,12 @@ from typing import Any
 
 import numpy as np
 
-from controller.stages.pmsm import PmsmStage
 from drive_hil.config import Scenario
+from drive_hil.controller.stages.pmsm import PmsmStage
+from drive_hil.emulator.adapters.pmsm import PmsmAdapter
 from drive_hil.models.pmsm import PmsmParams
 from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace
-from emulator.adapters.pmsm import PmsmAdapter
 
 #: report name -> ControllerEstimates signal
 ESTIMATE_NAMES = {"R_s": "R_s_hat", "lambda_m": "Psi_m_hat", "T_L": "T_L_hat"}

@@ -7,13 +7,13 @@ from typing import Any
 
 import numpy as np
 
-from controller.stages.srm import SrmStage
 from drive_hil.config import Scenario
+from drive_hil.controller.stages.srm import SrmStage
+from drive_hil.emulator.adapters.srm import SrmAdapter
 from drive_hil.errors import ConfigError
 from drive_hil.models.srm import SrmModel, SrmParams
 from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace, table_of
-from emulator.adapters.srm import SrmAdapter
 
 #: report name -> ControllerEstimates signal
 ESTIMATE_NAMES = {"r": "R_hat", "c0": "C0_hat", "c1": "C1_hat", "J": "J_hat", "B": "B_hat"}

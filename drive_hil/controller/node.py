@@ -2,8 +2,8 @@
 
 For each sample k it needs EncoderSample k and PhaseCurrents k (paired by SampleSeqLow), both
 passing their E2E checks; it hands the complete sample to its motor kind's control stage
-(:mod:`controller.stages`) and answers with one VoltageCommand echoing k. A sample it cannot
-complete (a sensor frame lost or failing E2E) gets a safe answer instead, OutputEnable = 0,
+(:mod:`drive_hil.controller.stages`) and answers with one VoltageCommand echoing k. A sample it
+cannot complete (a sensor frame lost or failing E2E) gets a safe answer instead, OutputEnable = 0,
 once the sample is known to be incomplete (the next sample starts, or in real time half a
 period passes), so neither side waits on it. In lockstep nothing here depends on wall time.
 It stops when the emulator reports FINISHED (or, in lockstep, SAFE_STATE), or when the
@@ -25,8 +25,8 @@ from typing import Any
 
 import can
 
-from controller.stages import ControlStage
 from drive_hil.config import Scenario
+from drive_hil.controller.stages import ControlStage
 from drive_hil.errors import Interrupted
 from drive_hil.faults import WireFaults
 from drive_hil.timing import Clock, CycleMonitor, Durations, MonotonicClock, percentiles_us

@@ -7,10 +7,10 @@ from collections.abc import Callable
 from typing import Any
 
 from drive_hil.config import Scenario
+from drive_hil.emulator.adapters import PHASE_INDEX
+from drive_hil.emulator.plant import srm
 from drive_hil.models.srm import ESTIMATE_SETS
 from drive_hil.units import RPM
-from emulator.adapters import PHASE_INDEX
-from emulator.plant import srm
 
 
 class SrmAdapter:

@@ -6,16 +6,16 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from controller.laws.pmsm_iol import IolGains, PmsmIolLaw
-from controller.laws.pmsm_mras import (
+from drive_hil.config import Scenario
+from drive_hil.controller.laws.pmsm_iol import IolGains, PmsmIolLaw
+from drive_hil.controller.laws.pmsm_mras import (
     FluxResistanceEstimator,
     MrasGains,
     MrasLoadEstimator,
     ObserverGains,
     error_matrix,
 )
-from controller.references import SpeedReference
-from drive_hil.config import Scenario
+from drive_hil.controller.references import SpeedReference
 from drive_hil.models.pmsm import ESTIMATE_SETS
 from drive_hil.wire.transforms import abc_to_dq, dq_to_abc
 

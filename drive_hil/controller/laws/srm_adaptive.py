@@ -61,7 +61,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.laws.srm import phase_current, shares
+from drive_hil.controller.laws.srm import phase_current, shares
 from drive_hil.models.srm import PHASE_SHIFT, SrmModel
 
 LAWS = ("lyapunov", "gradient", "normalized_gradient", "least_squares", "ls_forgetting")

@@ -34,6 +34,8 @@ import can
 import numpy as np
 
 from drive_hil.config import Scenario
+from drive_hil.emulator.adapters import PlantAdapter
+from drive_hil.emulator.load import LoadProfile
 from drive_hil.errors import Interrupted
 from drive_hil.faults import PlantFaults, WireFaults
 from drive_hil.records import MemoryRecorder, StreamRecorder
@@ -57,8 +59,6 @@ from drive_hil.wire.frames import (
     as_link,
 )
 from drive_hil.wire.protocol import Protocol
-from emulator.adapters import PlantAdapter
-from emulator.load import LoadProfile
 
 
 @dataclass

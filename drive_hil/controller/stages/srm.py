@@ -3,10 +3,10 @@ known parameters, or the adaptive control of sections 3.5-3.6 with one of its up
 
 from __future__ import annotations
 
-from controller.laws.srm import SrmControl, SrmGains
-from controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
-from controller.references import SpeedReference
 from drive_hil.config import Scenario
+from drive_hil.controller.laws.srm import SrmControl, SrmGains
+from drive_hil.controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
+from drive_hil.controller.references import SpeedReference
 from drive_hil.models.srm import ESTIMATE_SETS, SrmModel
 
 #: adaptation gains per SRM update law (relative rates, measured in docs/srm.md)

@@ -1,5 +1,0 @@
-"""The controller node: commutation, control laws and estimators behind a CAN node.
-
-Control laws (:mod:`controller.laws`) are small stages with ``reset()`` that know nothing of
-the bus; :mod:`controller.node` feeds them decoded sensor frames and sends the commands.
-"""
