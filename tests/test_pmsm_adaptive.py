@@ -32,6 +32,18 @@ def test_lyapunov_solution_satisfies_its_equation(gains: tuple[float, float, flo
     assert np.all(np.linalg.eigvalsh(p) > 0)
 
 
+def test_lyapunov_solution_of_the_seed_matrix_is_its_closed_form() -> None:
+    # A_M = [[0, 1], [-a, -b]] (+) [-k]: with Q = I, A' P + P A = -I solves by hand to
+    # p11 = (a^2 + a + b^2) / (2ab), p12 = 1 / (2a), p22 = (1 + a) / (2ab), p33 = 1 / (2k)
+    a, b, k = 1e4, 140.0, 1000.0
+    p = lyapunov_p(error_matrix(a, b, k))
+    want = np.array([[(a * a + a + b * b) / (2 * a * b), 1 / (2 * a), 0.0],
+                     [1 / (2 * a), (1 + a) / (2 * a * b), 0.0],
+                     [0.0, 0.0, 1 / (2 * k)]])
+    assert np.allclose(p, want, rtol=1e-12, atol=0.0)
+    assert (p == p.T).all()
+
+
 def _load_error_poles(sc: Scenario) -> np.ndarray:
     """Poles of (y~1, y~2, integral of the load estimate) under the scenario's gains:
     y~1' = y~2 - c dT,  y~2' = -k_w1 y~1 - k_w2 y~2,  T_hat = I + k_tp s, I' = k_ti s,
@@ -93,7 +105,7 @@ def test_estimates_converge_from_several_starts(ratio: float) -> None:
                              "run.duration_s=0.6"], f"ad-{ratio}")
     assert e.exit_reason == "finished" and c.exit_reason == "finished"
     est = estimates(sc, e.estimates_series, e.trace)
-    assert set(est) == {"R_s", "lambda_m", "T_L"}
+    assert set(est) == {"R_s", "psi_m", "T_L"}
     for name, v in est.items():
         assert v["rel_error"] < 0.02, (name, v)
     tr = tracking(sc, e.trace)

@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_continuous_lyapunov
 
 
 def error_matrix(k_w1: float, k_w2: float, k_id: float) -> np.ndarray:
@@ -46,9 +45,14 @@ def error_matrix(k_w1: float, k_w2: float, k_id: float) -> np.ndarray:
 
 def lyapunov_p(a_m: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
     """P with A_M' P + P A_M = -Q (eq. 14); Q = I as in the seed."""
-    qq = np.eye(a_m.shape[0]) if q is None else q
-    # scipy solves A X + X A^H = Q: pass A = A_M' and -Q
-    return np.asarray(solve_continuous_lyapunov(a_m.T, -qq))
+    n = a_m.shape[0]
+    qq = np.eye(n) if q is None else q
+    # vec(A' P + P A) = (I kron A' + A' kron I) vec(P), vec stacking columns: a 9x9 solve
+    # for the 3x3 A_M (a whole scipy import for one Bartels-Stewart solve is not worth it)
+    m = np.kron(np.eye(n), a_m.T) + np.kron(a_m.T, np.eye(n))
+    p = np.linalg.solve(m, -np.asarray(qq, dtype=float).reshape(-1, order="F"))
+    p = p.reshape(n, n, order="F")
+    return (p + p.T) / 2  # symmetric to the last bit, as the estimator's P b assumes
 
 
 @dataclass(frozen=True)
