@@ -172,7 +172,7 @@ def build_report(
           if "i_d_final_error_a" in track else []),
         _criterion("speed_rms_error_rpm", track["speed_rms_error_rpm"], cr.speed_rms_error_rpm),
         _criterion("lost_frames", float(lost), float(cr.lost_frames)),
-        _criterion("completed_cycles", float(sc.cycles - emu["cycles"]), 0.0),
+        _criterion("missing_cycles", float(sc.cycles - emu["cycles"]), 0.0),
     ]
     if math.isfinite(cr.torque_ripple) and kind.ripple:
         criteria.append(_criterion("torque_ripple", torque_ripple(sc, trace), cr.torque_ripple))

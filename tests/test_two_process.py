@@ -63,7 +63,7 @@ def test_drive_hil_run_seed_scenario_in_two_processes(tmp_path: Path) -> None:
     ids = {m.arbitration_id for m in frames}
     assert {0x100, 0x200, 0x210, 0x380} <= ids
     # seed 001: all three estimates, published on the bus, end within 2 % of the truth
-    assert set(rep["estimates"]) == {"R_s", "lambda_m", "T_L"}
+    assert set(rep["estimates"]) == {"R_s", "psi_m", "T_L"}
     for name, est in rep["estimates"].items():
         assert est["rel_error"] < 0.02, name
         assert est["initial"] != pytest.approx(est["true"], rel=0.1), name

@@ -15,7 +15,7 @@ from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace
 
 #: report name -> ControllerEstimates signal
-ESTIMATE_NAMES = {"R_s": "R_s_hat", "lambda_m": "Psi_m_hat", "T_L": "T_L_hat"}
+ESTIMATE_NAMES = {"R_s": "R_s_hat", "psi_m": "Psi_m_hat", "T_L": "T_L_hat"}
 SETTLE_BAND = 0.02
 
 
@@ -29,9 +29,9 @@ def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
     est = sc.controller.estimate
     p = sc.plant_params()
     model = sc.controller_model()
-    enabled = {"R_s": est.resistance, "lambda_m": est.flux, "T_L": est.load}
+    enabled = {"R_s": est.resistance, "psi_m": est.flux, "T_L": est.load}
     initial = {"R_s": est.r_s0 if est.r_s0 is not None else model.r_s,
-               "lambda_m": est.psi_m0 if est.psi_m0 is not None else model.psi_m,
+               "psi_m": est.psi_m0 if est.psi_m0 is not None else model.psi_m,
                "T_L": est.t_load0}
     out: dict[str, Any] = {}
     if not series or not any(enabled.values()):
