@@ -7,13 +7,22 @@ they fail, 2 for a usage or configuration error (one clear line, no traceback).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
+from typing import NoReturn
 
+from drive_hil.argtypes import positive_float, positive_int
 from drive_hil.errors import HilError, Interrupted
+from drive_hil.jsonout import dumps
 
 EPILOG = "Exit status: 0 pass, 1 fail, 2 usage or configuration error."
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line (the usage itself is one --help away)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _common(p: argparse.ArgumentParser, out_default: str = "runs/latest") -> None:
@@ -33,7 +42,7 @@ def _common(p: argparse.ArgumentParser, out_default: str = "runs/latest") -> Non
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="drive-hil",
         description="Hardware-in-the-loop electric-drive emulator over CAN.",
         epilog=EPILOG,
@@ -53,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog=EPILOG)
     _common(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--wall-timeout", type=float, default=600.0, metavar="S",
+    p.add_argument("--wall-timeout", type=positive_float, default=600.0, metavar="S",
                    help="kill both processes after S seconds of wall time (default 600)")
     p.add_argument("--quiet", action="store_true", help="print only the verdict line")
     p.add_argument("--json", action="store_true",
@@ -79,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "interface (needs root), or remove it.", epilog=EPILOG)
     p.add_argument("action", choices=["up", "down"])
     p.add_argument("--name", default="vcan0", help="interface name (default vcan0)")
-    p.add_argument("--txqueuelen", type=int, default=1000,
+    p.add_argument("--txqueuelen", type=positive_int, default=1000,
                    help="transmit queue length (default 1000: a 10 kHz loop needs more than "
                         "the kernel's default of 10)")
 
@@ -91,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rwdir", action="append", default=[], metavar="DIR",
                    help="another directory the guest may write (the working directory is)")
     p.add_argument("--kvm", action="store_true", help="use KVM (default: TCG emulation)")
-    p.add_argument("--timeout", type=float, default=1800.0, metavar="S",
+    p.add_argument("--timeout", type=positive_float, default=1800.0, metavar="S",
                    help="stop the VM after S seconds (default 1800)")
     p.add_argument("cmd", nargs=argparse.REMAINDER, help="-- CMD ARGS...")
 
@@ -105,7 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a scenario key and its values; repeatable (the product is run)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="an override for every run")
-    p.add_argument("--jobs", type=int, default=2, help="runs at the same time (default 2)")
+    p.add_argument("--jobs", type=positive_int, default=2,
+                   help="runs at the same time (default 2)")
+    p.add_argument("--json", action="store_true",
+                   help="print the summary rows as JSON on stdout (for CI)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (it is shown on a terminal)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--bus", default="auto", help="bus spec for every run (default auto)")
     p.add_argument("--lan", action="store_true", help="allow udp_multicast onto the network")
@@ -144,12 +158,15 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     if args.command == "sweep":
         from drive_hil.sweep import sweep
 
-        if args.jobs < 1:
-            raise HilError("--jobs must be at least 1")
         rows = sweep(args.scenario, args.grid, args.sets, args.jobs, Path(args.out), args.bus,
-                     args.lan)
+                     args.lan, progress=sys.stderr.isatty() and not args.no_progress)
         ok = sum(1 for r in rows if r.get("passed"))
-        print(f"drive-hil: sweep {ok}/{len(rows)} passed -> {Path(args.out) / 'summary.md'}")
+        if args.json:
+            print(dumps({"passed": ok == len(rows), "runs": len(rows), "runs_passed": ok,
+                         "summary_csv": str(Path(args.out) / "summary.csv"), "rows": rows}))
+        else:
+            print(f"drive-hil: sweep {ok}/{len(rows)} passed -> "
+                  f"{Path(args.out) / 'summary.md'}")
         return 0 if ok == len(rows) else 1
     if args.command == "scenarios":
         from drive_hil.scenario import load_scenario, packaged_scenarios
@@ -194,7 +211,7 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     report = runner.run_scenario(sc, spec, out, args.sets, args.lan, not args.no_plots,
                                  sys.stderr.isatty(), args.wall_timeout)
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(dumps(report))
     else:
         _print_summary(report, out, args.quiet)
     return int(report.get("exit_status", 0 if report.get("passed") else 1))

@@ -2,7 +2,8 @@
 
 Loading, validation and ``--set`` overrides are orchestration (:mod:`drive_hil.scenario`);
 this module only declares the tables, their defaults and the per-field limits
-(``metadata``: ``choices``, ``min``, ``max``, ``exclusive``) that the loader checks.
+(``metadata``: ``choices``, ``min``, ``max``, ``exclusive``, ``unbounded``) that the loader
+checks. Numbers must be finite unless the field is ``unbounded`` (inf: no limit).
 """
 
 from __future__ import annotations
@@ -39,6 +40,11 @@ def _nonneg() -> dict[str, Any]:
     return {"min": 0.0}
 
 
+def _limit(**meta: Any) -> dict[str, Any]:
+    """A pass limit: inf (the default where given) means no criterion."""
+    return {"min": 0.0, "unbounded": True, **meta}
+
+
 @dataclass(frozen=True)
 class TimingConfig:
     """CANoe-style cycle-time checks (real-time mode), driven by each message's cycle."""
@@ -60,19 +66,19 @@ class RunConfig:
     axis: int = field(default=0, metadata={"min": 0, "max": 7})
     #: lockstep: a sample whose answer has not come this long after it was offered is offered
     #: again (a slow or stopped controller only costs wall time; see peer_timeout_s)
-    command_timeout_s: float = field(default=0.02, metadata=_pos())
+    command_timeout_s: float = field(default=0.02, metadata=_pos() | {"max": 60.0})
     #: consecutive periods without a valid command before the latched safe state
     watchdog_periods: int = field(default=20, metadata={"min": 1, "max": 2000})
     #: longest wait for the first command (the controller may start after the emulator)
-    startup_timeout_s: float = field(default=15.0, metadata=_pos())
+    startup_timeout_s: float = field(default=15.0, metadata=_pos() | {"max": 86400.0})
     #: longest total silence of the peer before a node gives up (the controller ends; the
     #: emulator in lockstep latches PEER_LOST)
-    peer_timeout_s: float = field(default=3.0, metadata=_pos())
+    peer_timeout_s: float = field(default=3.0, metadata=_pos() | {"max": 86400.0})
     status_period_s: float = field(default=0.01, metadata=_pos())
     #: real time: busy-wait this long before each tick for a precise start (costs CPU)
     spin_us: float = field(default=0.0, metadata={"min": 0.0, "max": 10000.0})
     log_file: str = "frames.blf"
-    seed: int = 1
+    seed: int = field(default=1, metadata={"min": 0})
     #: each node asks the bus for its own axis's frames only (python-can ``set_filters``).
     #: On socketcan the kernel applies them: other axes' and unknown frames never reach
     #: Python, so per-axis cost stays flat, and they are not counted. Elsewhere python-can
@@ -118,7 +124,7 @@ class LoadConfig:
     torque_nm: float = 0.0
     start_s: float = field(default=0.0, metadata=_nonneg())
     #: the load ends here (inf: never)
-    end_s: float = math.inf
+    end_s: float = field(default=math.inf, metadata={"min": 0.0, "unbounded": True})
     #: random: uniform in mean_nm +- bound_nm, a new value every hold_s
     mean_nm: float = 0.0
     bound_nm: float = field(default=0.0, metadata=_nonneg())
@@ -207,20 +213,20 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class CriteriaConfig:
-    speed_final_error_rpm: float = field(default=1.0, metadata=_pos())
-    i_d_final_error_a: float = field(default=0.05, metadata=_pos())
-    speed_rms_error_rpm: float = field(default=math.inf, metadata=_pos())
+    speed_final_error_rpm: float = field(default=1.0, metadata=_limit(exclusive=True))
+    i_d_final_error_a: float = field(default=0.05, metadata=_limit(exclusive=True))
+    speed_rms_error_rpm: float = field(default=math.inf, metadata=_limit(exclusive=True))
     lost_frames: int = field(default=0, metadata={"min": 0})
     #: real time: deadline misses (commands late or missing) per cycle at most
-    miss_rate: float = field(default=math.inf, metadata=_nonneg())
+    miss_rate: float = field(default=math.inf, metadata=_limit())
     #: a run that enters the safe state (and, in real time, leaves it) may still pass
     safe_state_allowed: bool = False
     #: every enabled estimate ends within this relative error of the truth
-    estimate_rel_error: float = field(default=math.inf, metadata=_pos())
+    estimate_rel_error: float = field(default=math.inf, metadata=_limit(exclusive=True))
     #: the final errors are averaged over this last part of the run
     final_window_s: float = field(default=0.02, metadata=_pos())
     #: SRM: torque ripple at most (definition: drive_hil/report.py torque_ripple) and its window
-    torque_ripple: float = field(default=math.inf, metadata=_pos())
+    torque_ripple: float = field(default=math.inf, metadata=_limit(exclusive=True))
     ripple_window_s: float = field(default=0.02, metadata=_pos())
 
 

@@ -1,31 +1,53 @@
 """pytest plugin (entry point ``pytest11: drive_hil``): the emulator as a test fixture.
 
-For a controller's own CI: start drive-hil's emulator for a scenario on a bus, run the
-controller under test against it, assert on the emulator's report::
+For a controller's own CI. Two fixtures:
+
+``drive_hil_emulator``: drive-hil's emulator as a process on a bus, against the controller
+under test (any language, any process)::
 
     def test_my_ecu_holds_speed(drive_hil_emulator):
-        run = drive_hil_emulator("scenarios/pmsm_seed.toml", bus="socketcan:vcan0",
+        run = drive_hil_emulator("pmsm_seed", bus="socketcan:vcan0",
                                  sets=["criteria.estimate_rel_error=inf"])
-        start_my_controller("vcan0")          # the controller under test, any language
+        start_my_controller("vcan0", axis=run.axis)   # the controller under test
         report = run.wait(timeout=120)
         assert report["passed"], report["criteria"]
         assert report["latency_us"]["p99"] < 500
 
-Options: ``--drive-hil-bus SPEC`` sets the default bus (default ``socketcan:vcan0``).
-Every emulator a test started is stopped at the end of the test, whatever happened.
+``drive_hil_in_process``: a scenario run inside the test's process
+(:func:`drive_hil.api.run_in_process`), drive-hil's controller or the caller's own on a
+``can.BusABC``; it returns a :class:`drive_hil.api.Report`::
+
+    def test_the_seed_converges(drive_hil_in_process):
+        report = drive_hil_in_process("pmsm_seed", sets=["run.duration_s=1"])
+        assert report.criterion("speed_final_error_rpm").passed
+
+Scenarios are packaged names (``pmsm_seed``, ``drive-hil scenarios`` lists them) or paths.
+Every run's files (report.json, the frames log, trace.npz) stay under the test's
+``tmp_path`` (pytest keeps the last three sessions' folders), passed or failed. Every
+emulator a test started is stopped at the end of the test, whatever happened.
+
+Parallel workers (pytest-xdist) are kept apart: worker n gets node id (axis) ``n % 8`` on a
+socketcan bus and UDP ports ``43113 + 16 n`` on udp_multicast; ``run.axis`` and ``run.bus``
+tell the controller under test where to listen. Options: ``--drive-hil-bus SPEC`` sets the
+default bus (default ``socketcan:vcan0``).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
-import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+#: UDP ports one worker's runs may use (a base port plus one per axis)
+PORTS_PER_WORKER = 16
+BASE_PORT = 43113
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -34,13 +56,37 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="bus spec for the drive_hil_emulator fixture (default socketcan:vcan0)")
 
 
+def worker_index() -> int:
+    """pytest-xdist's worker number (``gw3`` -> 3); 0 without xdist."""
+    m = re.fullmatch(r"gw(\d+)", os.environ.get("PYTEST_XDIST_WORKER", ""))
+    return int(m.group(1)) if m else 0
+
+
+def isolate(bus: str, sets: Sequence[str], worker: int) -> tuple[str, list[str], int]:
+    """The bus spec and overrides that keep ``worker``'s runs apart from the other workers':
+    its own UDP ports on udp_multicast, its own axis on any other bus (unless the test set
+    one). Returns (bus, sets, axis)."""
+    sets = list(sets)
+    axis_set = [s for s in sets if s.replace(" ", "").startswith("run.axis=")]
+    axis = int(axis_set[-1].split("=", 1)[1]) if axis_set else 0
+    if bus.startswith("udp_multicast"):
+        if "port=" not in bus:
+            bus = f"{bus},port={BASE_PORT + PORTS_PER_WORKER * worker}"
+    elif not axis_set and worker:
+        axis = worker % 8
+        sets.append(f"run.axis={axis}")
+    return bus, sets, axis
+
+
 class EmulatorRun:
     """A running ``drive-hil emulator`` process and, once it ends, its report."""
 
-    def __init__(self, scenario: str, bus: str, sets: list[str], out: Path) -> None:
+    def __init__(self, scenario: str, bus: str, sets: list[str], out: Path, axis: int) -> None:
         self.out = out
-        cmd = [sys.executable, "-m", "drive_hil.cli", "emulator", scenario, "--bus", bus, "--out",
-               str(out), "--report"]
+        self.bus = bus
+        self.axis = axis
+        cmd = [sys.executable, "-P", "-m", "drive_hil.cli", "emulator", scenario, "--bus", bus,
+               "--out", str(out), "--report"]
         for s in sets:
             cmd += ["--set", s]
         self.process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -70,16 +116,16 @@ class EmulatorRun:
 
 
 @pytest.fixture
-def drive_hil_emulator(request: pytest.FixtureRequest) -> Iterator[Any]:
+def drive_hil_emulator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
     """Factory: ``drive_hil_emulator(scenario, bus=None, sets=(), out=None) -> EmulatorRun``."""
     runs: list[EmulatorRun] = []
     default_bus = str(request.config.getoption("--drive-hil-bus"))
-    tmp = tempfile.TemporaryDirectory(prefix="drive-hil-")
 
-    def start(scenario: str, bus: str | None = None, sets: list[str] | tuple[str, ...] = (),
+    def start(scenario: str, bus: str | None = None, sets: Sequence[str] = (),
               out: str | Path | None = None) -> EmulatorRun:
-        d = Path(out) if out is not None else Path(tmp.name) / f"run{len(runs)}"
-        run = EmulatorRun(str(scenario), bus or default_bus, list(sets), d)
+        d = Path(out) if out is not None else tmp_path / f"drive-hil-run{len(runs)}"
+        spec, sets2, axis = isolate(bus or default_bus, sets, worker_index())
+        run = EmulatorRun(str(scenario), spec, sets2, d, axis)
         runs.append(run)
         return run
 
@@ -88,4 +134,22 @@ def drive_hil_emulator(request: pytest.FixtureRequest) -> Iterator[Any]:
     finally:
         for r in runs:
             r.stop()
-        tmp.cleanup()
+
+
+@pytest.fixture
+def drive_hil_in_process(tmp_path: Path) -> Callable[..., Any]:
+    """Factory: ``drive_hil_in_process(scenario, sets=(), emulator_bus=None,
+    controller_bus=None) -> drive_hil.api.Report``; the run's report.json and trace.npz go
+    to ``tmp_path/drive-hil-inproc<n>``."""
+    from drive_hil.api import run_in_process
+
+    count = [0]
+
+    def run(scenario: str, sets: Sequence[str] = (), emulator_bus: Any = None,
+            controller_bus: Any = None) -> Any:
+        out = tmp_path / f"drive-hil-inproc{count[0]}"
+        count[0] += 1
+        return run_in_process(scenario, overrides=sets, emulator_bus=emulator_bus,
+                              controller_bus=controller_bus, out=out)
+
+    return run

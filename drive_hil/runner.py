@@ -33,6 +33,7 @@ from drive_hil.config import Scenario
 from drive_hil.errors import BusSpecError, ConfigError, Interrupted, LeakRefused
 from drive_hil.host import netns
 from drive_hil.host import realtime as host_realtime
+from drive_hil.jsonout import clean, json_default
 from drive_hil.records import (
     FRAMES_SPOOL,
     TRACE_NPZ,
@@ -61,7 +62,7 @@ OUTPUTS = (EMULATOR_JSON, CONTROLLER_JSON, REPORT_JSON, TRACE_NPZ, FRAMES_SPOOL,
 def write_json(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
     try:
-        tmp.write_text(json.dumps(data, indent=2, default=_json_default, allow_nan=False) + "\n")
+        tmp.write_text(json.dumps(data, indent=2, default=json_default, allow_nan=False) + "\n")
         tmp.replace(path)
     except OSError as exc:
         with contextlib.suppress(OSError):
@@ -69,31 +70,9 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
         raise RecordError(f"cannot write {path}: {exc.strerror or exc}") from exc
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return _finite(float(o))
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
-
-
-def _finite(x: float) -> float | None:
-    return x if x == x and abs(x) != float("inf") else None
-
-
-def _clean(o: Any) -> Any:
-    """NaN and infinities become null: report.json is strict JSON."""
-    if isinstance(o, float):
-        return _finite(o)
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_clean(v) for v in o]
-    return o
-
-
-def prepare_out(out: Path, sc: Scenario) -> None:
-    """``out`` exists as a writable folder, without the files of an earlier run."""
+def ensure_out(out: Path, sc: Scenario) -> None:
+    """``out`` exists as a writable folder, and so does the folder of the run's log file
+    (checked now: a run must not fail at its end and lose its record)."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder")
     try:
@@ -102,6 +81,19 @@ def prepare_out(out: Path, sc: Scenario) -> None:
         raise ConfigError(f"--out {out}: cannot create it: {exc.strerror or exc}") from exc
     if not os.access(out, os.W_OK | os.X_OK):
         raise ConfigError(f"--out {out}: not writable")
+    log_dir = (out / sc.run.log_file).parent
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"run.log_file {sc.run.log_file}: cannot create {log_dir}: "
+                          f"{exc.strerror or exc}") from exc
+    if not os.access(log_dir, os.W_OK | os.X_OK):
+        raise ConfigError(f"run.log_file {sc.run.log_file}: {log_dir} is not writable")
+
+
+def prepare_out(out: Path, sc: Scenario) -> None:
+    """``out`` exists as a writable folder, without the files of an earlier run."""
+    ensure_out(out, sc)
     remove_outputs(out, (*OUTPUTS, sc.run.log_file))
 
 
@@ -144,7 +136,7 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     if standalone:
         prepare_out(out, sc)
     else:
-        out.mkdir(parents=True, exist_ok=True)
+        ensure_out(out, sc)
     applied = host_realtime.apply(sc, "emulator")
     link = _link(sc, spec, lan, "emulator")
     plant = motors.get(sc.motor.kind).plant(sc)
@@ -169,7 +161,7 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     summary["host_realtime"] = applied
     # peak resident memory of this process (KiB on Linux): flat whatever the run's length
     summary["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 2)
-    write_json(out / EMULATOR_JSON, _clean(summary))
+    write_json(out / EMULATOR_JSON, clean(summary))
     if not standalone:
         return 0 if result.exit_reason == "finished" else 1
     # run alone (a foreign controller on the bus): the emulator's own verdict and report
@@ -179,18 +171,18 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     problems = [] if result.exit_reason == "finished" else [
         f"emulator ended: {result.exit_reason}"]
     trace = _load_trace(out)
-    emu = json.loads(json.dumps(_clean(summary), default=str))
+    emu = json.loads(json.dumps(clean(summary), default=str))
     emu["estimates_series"] = series
     report = build_report(sc, str(spec), emu, None, trace,
                           {"emulator": os.getpid(), "controller": None},
                           result.wall_time_s, problems)
     report["log_file"] = str(out / sc.run.log_file)
-    write_json(out / REPORT_JSON, _clean(report))
+    write_json(out / REPORT_JSON, clean(report))
     return exit_status_for(result.interrupted_by, bool(report["passed"]))
 
 
 def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) -> int:
-    out.mkdir(parents=True, exist_ok=True)
+    ensure_out(out, sc)
     applied = host_realtime.apply(sc, "controller")
     link = _link(sc, spec, lan, "controller")
     try:
@@ -201,7 +193,7 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
     summary = result.summary()
     summary["pid"] = os.getpid()
     summary["host_realtime"] = applied
-    write_json(out / CONTROLLER_JSON, _clean(summary))
+    write_json(out / CONTROLLER_JSON, clean(summary))
     return 0 if result.exit_reason == "finished" else 1
 
 
@@ -395,7 +387,7 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
                                                            emu.get("estimates_series"))]
     report["exit_status"] = (2 if kids.signum is None and 2 in codes.values()
                              else exit_status_for(kids.signum, bool(report.get("passed"))))
-    write_json(out / REPORT_JSON, _clean(report))
+    write_json(out / REPORT_JSON, clean(report))
     return report
 
 

@@ -77,6 +77,8 @@ def _check(value: Any, meta: Any, path: str) -> None:
     if isinstance(value, int | float) and not isinstance(value, bool):
         if isinstance(value, float) and math.isnan(value):
             raise ConfigError(f"{path}: NaN is not a value")
+        if isinstance(value, float) and math.isinf(value) and not meta.get("unbounded"):
+            raise ConfigError(f"{path}: must be a finite number, got {value}")
         lo = meta.get("min")
         if lo is not None and (value < lo or (meta.get("exclusive") and value == lo)):
             rel = ">" if meta.get("exclusive") else ">="

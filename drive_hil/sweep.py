@@ -14,7 +14,7 @@ import json
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +40,7 @@ def run_name(combo: dict[str, str]) -> str:
 
 
 def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out: Path,
-          bus: str, lan: bool) -> list[dict[str, Any]]:
+          bus: str, lan: bool, progress: bool = False) -> list[dict[str, Any]]:
     grid = parse_grid(grid_items)
     keys = [k for k, _ in grid]
     combos = [dict(zip(keys, vals, strict=True))
@@ -57,7 +57,7 @@ def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out:
         index, combo = index_combo
         name = run_name(combo)
         run_dir = out / name
-        cmd = [sys.executable, "-m", "drive_hil.cli", "run", scenario, "--out", str(run_dir),
+        cmd = [sys.executable, "-P", "-m", "drive_hil.cli", "run", scenario, "--out", str(run_dir),
                "--no-plots", "--quiet", "--bus", bus]
         if bus.startswith("socketcan"):
             cmd += ["--set", f"run.axis={index % 8}"]  # runs on one bus stay apart by node id
@@ -66,7 +66,11 @@ def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out:
         if lan:
             cmd.append("--lan")
         t0 = time.monotonic()
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        except subprocess.TimeoutExpired:  # run's own wall timeout failed: a row, not a crash
+            return {"run": name, **combo, "exit_status": None, "passed": False,
+                    "problem": "no end after 3600 s"}
         wall = time.monotonic() - t0
         row: dict[str, Any] = {"run": name, **combo, "exit_status": proc.returncode,
                                "wall_time_s": round(wall, 2)}
@@ -87,10 +91,22 @@ def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out:
             row["estimate_error_norm"] = rep["estimate_errors"].get("relative_norm")
         return row
 
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        rows = list(pool.map(one, enumerate(combos)))
-    write_summary(rows, out)
-    return rows
+    from tqdm import tqdm
+
+    rows: list[dict[str, Any] | None] = [None] * len(combos)
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool, \
+            tqdm(total=len(combos), unit="run", disable=not progress, desc="sweep") as bar:
+        futures = {pool.submit(one, ic): ic[0] for ic in enumerate(combos)}
+        passed = 0
+        for fut in as_completed(futures):
+            row = fut.result()
+            rows[futures[fut]] = row  # rows in grid order, whatever order they finish in
+            passed += bool(row.get("passed"))
+            bar.update(1)
+            bar.set_postfix(passed=passed)
+    done = [r for r in rows if r is not None]
+    write_summary(done, out)
+    return done
 
 
 def write_summary(rows: list[dict[str, Any]], out: Path) -> None:

@@ -174,3 +174,71 @@ def test_analyze_and_wcrt_cli_json(tmp_path: Path) -> None:
 def test_analysis_cli_user_errors(args: list[str]) -> None:
     r = _cli(*args)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+
+
+def _write(path: Path, msgs: list[can.Message]) -> Path:
+    with can.Logger(str(path)) as log:
+        for m in msgs:
+            log.on_message_received(m)
+    return path
+
+
+def test_fail_on_thresholds_fail_a_log_with_misses(tmp_path: Path) -> None:
+    path = _write(tmp_path / "x.blf", synthetic_frames())  # 4 of 200 commands late
+    args = ["analyze", str(path), "--cycle-us", "1000", "--json"]
+    r = _cli(*args, "--fail-on", "deadline_misses>0", "--fail-on", "bus_load>0.99")
+    assert r.returncode == 1, r.stderr
+    assert "deadline_misses>0: deadline_misses is 4" in r.stderr
+    assert "bus_load" not in r.stderr  # a threshold not crossed says nothing
+    res = json.loads(r.stdout)
+    assert res["fail_on"]["crossed"] == ["deadline_misses>0: deadline_misses is 4"]
+    ok = _cli(*args, "--fail-on", "deadline_misses>4", "--fail-on", "wrong_length>0")
+    assert ok.returncode == 0, ok.stderr
+    clean = _write(tmp_path / "clean.blf", synthetic_frames(late_every=0))
+    assert _cli("analyze", str(clean), "--cycle-us", "1000",
+                "--fail-on", "deadline_misses>0").returncode == 0
+    bad = _cli(*args, "--fail-on", "deadline_misses=>0")
+    assert bad.returncode == 2 and "expected METRIC OP VALUE" in bad.stderr
+
+
+def test_a_metric_the_log_cannot_give_fails_rather_than_passes(tmp_path: Path) -> None:
+    only_sensors = [m for m in synthetic_frames(20) if m.arbitration_id != P.command.frame_id]
+    path = _write(tmp_path / "x.asc", only_sensors)
+    r = _cli("analyze", str(path), "--fail-on", "latency_p99_us>500")
+    assert r.returncode == 1 and "latency_p99_us has no value" in r.stderr
+
+
+def test_one_frame_gives_strict_json_and_an_empty_log_is_refused(tmp_path: Path) -> None:
+    one = _write(tmp_path / "one.blf", synthetic_frames(1)[:1])
+    r = _cli("analyze", str(one), "--json")
+    assert r.returncode == 0, r.stderr
+    assert "NaN" not in r.stdout and "Infinity" not in r.stdout
+    res = json.loads(r.stdout)
+    assert res["frames"] == 1 and res["bus_load"]["exact"] is None
+    empty = tmp_path / "empty.asc"
+    empty.write_text("")
+    e = _cli("analyze", str(empty))
+    assert e.returncode == 2 and "holds no frames" in e.stderr
+
+
+def test_a_corrupt_blf_is_one_line(tmp_path: Path) -> None:
+    good = _write(tmp_path / "good.blf", synthetic_frames(50))
+    for name, data in (("garbage.blf", b"garbage"), ("cut.blf", good.read_bytes()[:200])):
+        (tmp_path / name).write_bytes(data)
+        r = _cli("analyze", str(tmp_path / name))
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_partial_last_window_is_divided_by_its_own_length(tmp_path: Path) -> None:
+    # 0.25 s of a constant 1 kHz frame stream: two full 100 ms windows and a half one, all
+    # at the same load; a full-width divisor would show the half window at half the load
+    msgs = [can.Message(timestamp=T0 + k * 1e-3, arbitration_id=0x555, data=bytes(8),
+                        is_extended_id=False) for k in range(251)]
+    res = analyze(read_log(_write(tmp_path / "x.blf", msgs)), DB, 500_000)
+    w = res["bus_load_windows"]
+    assert w["width_s"][-1] == pytest.approx(0.05, abs=1e-6)  # BLF stamps: 10 ns steps
+    loads = w["load"]
+    assert len(loads) == 3
+    assert loads[2] == pytest.approx(loads[0], rel=0.05)
+    assert res["bus_load"]["max_window"] == pytest.approx(max(loads[:2]))

@@ -82,6 +82,18 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
         ["run", "scenarios/pmsm_seed.toml", "--bus", "nosuchiface:x"],
         ["run", "scenarios/pmsm_seed.toml", "--bus", "virtual:x"],
         ["emulator", "scenarios/pmsm_seed.toml", "--bus", "socketcan:nosuchcan0"],
+        # issue 14's list: each was a traceback or silently accepted
+        ["run", "pmsm_seed", "--set", "run.duration_s=inf"],
+        ["run", "pmsm_seed", "--set", "run.command_timeout_s=inf"],
+        ["run", "pmsm_seed", "--set", "run.startup_timeout_s=inf"],
+        ["run", "pmsm_seed", "--set", "run.peer_timeout_s=inf"],
+        ["run", "pmsm_seed", "--set", "run.peer_timeout_s=1e300"],
+        ["run", "pmsm_seed", "--set", "run.seed=-1", "--set", 'load.kind="random"'],
+        ["run", "pmsm_seed", "--set", "plant.v_dc=inf"],
+        ["run", "pmsm_seed", "--set", "motor.pmsm.r_s=inf"],
+        ["run", "pmsm_seed", "--bus", "udp_multicast:239.74.163.2,bogus=1"],
+        ["run", "pmsm_seed", "--bus", "udp_multicast:239.74.163.2,link=python-can,bogus=1"],
+        ["emulator", "pmsm_seed", "--bus", "socketcan:vcan9,bogus=1"],
     ],
 )
 def test_cli_user_errors_exit_2_with_one_line(args: list[str]) -> None:
@@ -90,6 +102,42 @@ def test_cli_user_errors_exit_2_with_one_line(args: list[str]) -> None:
     assert "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("drive-hil: error:"), r.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["run", "pmsm_seed", "--wall-timeout", "-1"],
+    ["run", "pmsm_seed", "--wall-timeout", "nan"],
+    ["run", "pmsm_seed", "--wall-timeout", "inf"],
+    ["wcrt", "--bitrate", "0"],
+    ["analyze", "x.blf", "--bitrate", "-5"],
+    ["sweep", "pmsm_seed", "--jobs", "0", "--out", "x"],
+    ["nonsense"],
+])
+def test_usage_errors_are_one_line_too(args: list[str]) -> None:
+    r = _cli(*args)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and ": error: " in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("sub", ["run", "emulator", "controller"])
+@pytest.mark.parametrize("where", ["a file", "under a file"])
+def test_a_bad_out_folder_is_one_line_and_exit_2(tmp_path: Path, sub: str, where: str) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    out = afile if where == "a file" else afile / "sub"
+    r = _cli(sub, "pmsm_seed", "--out", str(out), "--set", "run.duration_s=0.01")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and f"--out {out}" in lines[0], r.stderr
+
+
+def test_a_log_file_in_a_missing_folder_is_made_before_the_run(tmp_path: Path) -> None:
+    from drive_hil.runner import prepare_out
+
+    sc = load_scenario("pmsm_seed", ['run.log_file="logs/today/frames.blf"'])
+    prepare_out(tmp_path / "out", sc)
+    assert (tmp_path / "out" / "logs" / "today").is_dir()
 
 
 @pytest.mark.parametrize("sub", ["run", "emulator", "controller"])

@@ -121,23 +121,34 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
                     nominal_time[sel] = B.nominal_bits(int(size), is_ext) / bitrate
                     worst_time[sel] = B.worst_case_bits(int(size), is_ext) / bitrate
                     nominal_bits[sel] = B.nominal_bits(int(size), is_ext)
-    span = duration if duration > 0 else float("nan")
+    # one frame, or frames all at one instant, span no time: no load figure (never NaN)
+    def per_span(busy: np.ndarray) -> float | None:
+        return float(busy.sum() / duration) if duration > 0 else None
+
     res["bus_load"] = {
-        "exact": float(exact_time.sum() / span),
-        "nominal": float(nominal_time.sum() / span),
-        "worst_case": float(worst_time.sum() / span),
+        "exact": per_span(exact_time),
+        "nominal": per_span(nominal_time),
+        "worst_case": per_span(worst_time),
         "bits_exact": float((exact_time * bitrate).sum()) if not fd.any() else None,
         "stuff_bits": float((exact_time * bitrate).sum() - nominal_bits.sum())
         if not fd.any() else None,
     }
     window = 0.1
-    edges = np.arange(t[0], t[-1] + window, window)
+    full = int(duration // window)
+    edges = t[0] + window * np.arange(full + 1)
+    if duration > full * window:  # the partial last window ends at the last frame
+        edges = np.append(edges, t[-1])
     if edges.size >= 2:
         per, _ = np.histogram(t, bins=edges, weights=exact_time)
+        widths = np.diff(edges)
         res["bus_load_windows"] = {"window_s": window,
                                    "t_s": [float(e - t[0]) for e in edges[:-1]],
-                                   "load": [float(x / window) for x in per]}
-        res["bus_load"]["max_window"] = float(per.max() / window)
+                                   "width_s": [float(w) for w in widths],
+                                   "load": [float(x / w) for x, w in zip(per, widths,
+                                                                         strict=True)]}
+        # the highest full window; a log shorter than one window has only its own span
+        res["bus_load"]["max_window"] = (float(per[:full].max() / window) if full
+                                         else res["bus_load"]["exact"])
 
     # ------------------------------------------------------------ per message
     by_base: dict[int, Any] = {m.frame_id: m for m in db.messages}

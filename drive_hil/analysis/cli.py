@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from drive_hil.analysis.thresholds import METRICS, crossed, parse_threshold
 from drive_hil.analysis.wcrt import WcrtMessage, analyse
+from drive_hil.argtypes import nonneg_float, positive_float
 from drive_hil.errors import ConfigError
+from drive_hil.jsonout import dumps
 from drive_hil.wire.protocol import MAX_AXES, cycle_time_s, load_database
 
 
@@ -23,31 +25,38 @@ def add_parsers(sub: Any, epilog: str) -> None:
                        "other tool.", epilog=epilog)
     p.add_argument("log", help="the log file")
     p.add_argument("--dbc", default=None, help="DBC file (default dbc/drive.dbc)")
-    p.add_argument("--bitrate", type=float, default=1_000_000, help="nominal bitrate [bit/s]")
-    p.add_argument("--data-bitrate", type=float, default=None,
+    p.add_argument("--bitrate", type=positive_float, default=1_000_000,
+                   help="nominal bitrate [bit/s]")
+    p.add_argument("--data-bitrate", type=positive_float, default=None,
                    help="CAN FD data-phase bitrate [bit/s] (default: the nominal)")
-    p.add_argument("--cycle-us", type=float, default=None,
+    p.add_argument("--cycle-us", type=positive_float, default=None,
                    help="the control period of the run [us], for the frames that follow it "
                         "(default: the DBC's GenMsgCycleTimeUs)")
-    p.add_argument("--cycle-tolerance", type=float, default=0.5,
+    p.add_argument("--cycle-tolerance", type=positive_float, default=0.5,
                    help="relative bound of a cycle-time violation (default 0.5)")
-    p.add_argument("--deadline-us", type=float, default=None,
+    p.add_argument("--deadline-us", type=positive_float, default=None,
                    help="latency deadline [us] (default: one control period)")
     p.add_argument("--wcrt", action="store_true",
                    help="add the analytical worst-case response time per message and flag "
                         "measured responses above it")
-    p.add_argument("--jitter-us", type=float, default=0.0, help="queuing jitter for --wcrt")
+    p.add_argument("--jitter-us", type=nonneg_float, default=0.0,
+                   help="queuing jitter for --wcrt")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", default=None, help="write PNG plots and summary.md here")
+    p.add_argument("--fail-on", action="append", default=[], metavar="EXPR",
+                   help="exit 1 when METRIC OP VALUE holds, e.g. deadline_misses>0, "
+                        "bus_load>0.7, e2e_errors>0; repeatable. Metrics: "
+                        + ", ".join(METRICS))
 
     p = sub.add_parser("wcrt", help="worst-case response times of the DBC's message set",
                        description="Worst-case response time of every message by the revised "
                        "CAN schedulability analysis (Davis, Burns, Bril, Lukkien 2007), with "
                        "worst-case bit stuffing.", epilog=epilog)
     p.add_argument("--dbc", default=None, help="DBC file (default dbc/drive.dbc)")
-    p.add_argument("--bitrate", type=float, default=1_000_000, help="bitrate [bit/s]")
+    p.add_argument("--bitrate", type=positive_float, default=1_000_000, help="bitrate [bit/s]")
     p.add_argument("--axes", type=int, default=1, help="drives on the bus (1..8, default 1)")
-    p.add_argument("--jitter-us", type=float, default=0.0, help="queuing jitter of every message")
+    p.add_argument("--jitter-us", type=nonneg_float, default=0.0,
+                   help="queuing jitter of every message")
     p.add_argument("--scenario", default=None,
                    help="take periods from this scenario (control, status, estimates)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -92,7 +101,7 @@ def run_wcrt(args: argparse.Namespace) -> int:
     res = analyse(message_set(db, args.axes, args.jitter_us * 1e-6, periods), args.bitrate)
     res["axes"] = args.axes
     if args.json:
-        print(json.dumps(res, indent=2))
+        print(dumps(res))
     else:
         verdict = "schedulable" if res["schedulable"] else "NOT schedulable"
         print(f"bitrate {args.bitrate / 1e3:.0f} kbit/s, {args.axes} axis(es), utilization "
@@ -120,10 +129,11 @@ def run_analyze(args: argparse.Namespace) -> int:
     from drive_hil.analysis.analyze import analyze
     from drive_hil.analysis.logs import read_log
 
-    if args.bitrate <= 0 or (args.data_bitrate is not None and args.data_bitrate <= 0):
-        raise ConfigError("bitrates must be positive")
+    thresholds = [parse_threshold(x) for x in args.fail_on]
     db = load_database(args.dbc)
     fr = read_log(args.log)
+    if len(fr) == 0:
+        raise ConfigError(f"{args.log}: the log holds no frames")
     cyc = args.cycle_us * 1e-6 if args.cycle_us else None
     res = analyze(fr, db, args.bitrate, args.data_bitrate, args.cycle_tolerance,
                   args.deadline_us * 1e-6 if args.deadline_us else None, cyc)
@@ -153,12 +163,15 @@ def run_analyze(args: argparse.Namespace) -> int:
         from drive_hil.analysis.report_out import write_outputs
 
         res["outputs"] = [str(p) for p in write_outputs(res, fr, db, Path(args.out))]
+    failures = crossed(res, thresholds)
+    res["fail_on"] = {"thresholds": [str(th) for th in thresholds], "crossed": failures}
     if args.json:
         res.pop("bus_load_windows", None) if not args.out else None
-        json.dump(res, sys.stdout, indent=2, default=float)
-        print()
+        print(dumps(res))
     else:
         from drive_hil.analysis.report_out import summary_markdown
 
         print(summary_markdown(res))
-    return 0
+    for line in failures:
+        print(f"drive-hil: analyze: threshold crossed: {line}", file=sys.stderr)
+    return 1 if failures else 0

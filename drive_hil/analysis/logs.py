@@ -36,6 +36,8 @@ def read_log(path: str | Path) -> FrameArrays:
         reader = can.LogReader(str(p))
     except (ValueError, ImportError, OSError) as exc:
         raise ConfigError(f"cannot read {p}: {exc}") from exc
+    except Exception as exc:  # a corrupt header (BLF: struct.error, zlib.error, ...)
+        raise ConfigError(f"cannot parse {p} as a CAN log: {exc or type(exc).__name__}") from exc
     try:
         for m in reader:
             t.append(m.timestamp)

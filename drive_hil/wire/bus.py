@@ -11,6 +11,8 @@ loopback interface (a private network namespace, see :mod:`drive_hil.host.netns`
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import ipaddress
 import socket
 import sys
@@ -100,7 +102,26 @@ def parse_spec(spec: str) -> BusSpec:
             raise BusSpecError(
                 f"udp_multicast needs a multicast group address, got {channel!r}"
             ) from None
+    _check_options(interface, options, spec)
     return BusSpec(interface, channel, options)
+
+
+def _check_options(interface: str, options: dict[str, Any], spec: str) -> None:
+    """Every option is taken by what will open the bus: drive-hil's lean link (socketcan,
+    udp_multicast) or python-can's interface; an option nobody reads is an error, not
+    silently ignored."""
+    if not options:
+        return
+    lean = interface in ("socketcan", "udp_multicast") and options.get("link") != "python-can"
+    known = set(LINK_OPTIONS) if lean else (bus_options(interface) or set()) | set(LINK_OPTIONS)
+    if not lean and bus_options(interface) is None:
+        return  # the backend does not import here: python-can will judge
+    unknown = sorted(set(options) - known)
+    if unknown:
+        taker = ("drive-hil's link (link=python-can passes options to python-can)" if lean
+                 else f"python-can's {interface} interface")
+        raise BusSpecError(f"unknown bus option {', '.join(unknown)} in {spec!r}: "
+                           f"{taker} takes {', '.join(sorted(known))}")
 
 
 def socketcan_up(name: str) -> bool:
@@ -196,9 +217,33 @@ def check_multicast_confined(group: str, proc_net: Path = Path("/proc/self/net")
     )
 
 
+#: options python-can reads for every interface (BusABC and its configuration)
+_GENERIC_OPTIONS = {"bitrate", "data_bitrate", "fd", "timing", "receive_own_messages",
+                    "can_filters", "hop_limit"}
+
+
+def bus_options(interface: str) -> set[str] | None:
+    """The keyword options python-can's ``interface`` takes, or None where they cannot be
+    read (its module does not import here). An option outside them would be ignored."""
+    try:
+        module, cls_name = can.interfaces.BACKENDS[interface]
+        cls = getattr(importlib.import_module(module), cls_name)
+        params = inspect.signature(cls.__init__).parameters
+    except Exception:  # a backend that needs a vendor library: python-can checks it later
+        return None
+    named = {n for n, p in params.items()
+             if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL) and n not in ("self", "channel")}
+    return named | _GENERIC_OPTIONS
+
+
 def open_bus(spec: str | BusSpec, *, lan: bool = False, **extra: Any) -> can.BusABC:
     """Open the python-can bus a spec names; udp_multicast only when confined (or ``lan``)."""
     bs = spec if isinstance(spec, BusSpec) else parse_spec(spec)
+    known = bus_options(bs.interface)
+    unknown = sorted(set(bs.options) - known) if known is not None else []
+    if unknown:
+        raise BusSpecError(f"unknown bus option {', '.join(unknown)} for python-can's "
+                           f"{bs.interface} interface; it takes {', '.join(sorted(known or ()))}")
     kwargs: dict[str, Any] = {**bs.options, **extra}
     if bs.is_multicast and not lan:
         check_multicast_confined(bs.channel)
