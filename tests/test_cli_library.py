@@ -18,16 +18,84 @@ DRIVE_HIL = Path(sys.executable).parent / "drive-hil"
 needs_netns = pytest.mark.skipif(not netns.available(), reason="no private network namespace")
 
 
-def test_the_wheel_ships_the_dbc_and_the_scenarios(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    # build from a copy: setuptools writes build/ and *.egg-info beside the sources
+    src = out / "src"
+    subprocess.run(["git", "clone", "-q", "--no-hardlinks", str(ROOT), str(src)], check=True,
+                   timeout=120)
+    for rel in subprocess.run(["git", "ls-files", "-m", "-o", "--exclude-standard"],
+                              cwd=ROOT, capture_output=True, text=True).stdout.split():
+        if (ROOT / rel).is_file():  # the working tree as it is, committed or not
+            (src / rel).parent.mkdir(parents=True, exist_ok=True)
+            (src / rel).write_bytes((ROOT / rel).read_bytes())
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
-                        "-w", str(tmp_path), str(ROOT)],
+                        "-w", str(out), str(src)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    (wheel,) = tmp_path.glob("drive_hil-*.whl")
+    (whl,) = out.glob("drive_hil-*.whl")
+    return whl
+
+
+def test_the_wheel_ships_the_dbc_the_scenarios_and_one_package(wheel: Path) -> None:
     names = set(zipfile.ZipFile(wheel).namelist())
     assert "drive_hil/data/dbc/drive.dbc" in names
     for s in (ROOT / "scenarios").glob("*.toml"):
         assert f"drive_hil/data/scenarios/{s.name}" in names
+    assert "drive_hil/emulator/node.py" in names and "drive_hil/controller/node.py" in names
+    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert tops == {"drive_hil"}  # nothing a user's controller.py or emulator.py can shadow
+
+
+@pytest.mark.netns
+@needs_netns
+def test_from_a_wheel_in_a_fresh_venv_in_a_folder_that_shadows_everything(
+        wheel: Path, tmp_path: Path) -> None:
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index",
+                        str(wheel)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    # the dependencies (python-can, cantools, ...) from this test's environment, not drive-hil
+    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    deps = [p for p in sys.path if p.endswith("site-packages")]
+    Path(site, "deps-from-the-test-env.pth").write_text("\n".join(deps) + "\n")
+    work = tmp_path / "project"
+    work.mkdir()
+    for name in ("controller", "emulator", "hil"):
+        (work / f"{name}.py").write_text('raise SystemExit("shadowed by a user file")\n')
+    exe = venv / "bin" / "drive-hil"
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([str(exe), *args], capture_output=True, text=True, timeout=300,
+                              cwd=work)
+
+    v = cli("--version")
+    assert v.returncode == 0 and v.stdout.startswith("drive-hil "), v.stderr
+    run = cli("run", "pmsm_seed", "--json", "--no-plots", "--set", "run.duration_s=0.3")
+    assert run.returncode == 0, run.stderr[-2000:]
+    rep = json.loads(run.stdout)
+    assert rep["passed"] is True and rep["cycles"] == 3000
+    assert rep["scenario_file"].startswith(site)  # the scenario packaged in the wheel
+    w = cli("wcrt", "--scenario", "pmsm_seed")
+    assert w.returncode == 1 and "NOT schedulable" in w.stdout  # 0.1 ms on 1 Mbit/s
+    (work / "check.py").write_text(
+        "import drive_hil\n"
+        "from drive_hil.api import load, run_in_process\n"
+        "sc = load('pmsm_known', overrides=['run.duration_s=0.3'])\n"
+        "report = run_in_process(sc)\n"
+        "print(drive_hil.__file__)\n"
+        "print(report.passed, report.cycles)\n")
+    s = subprocess.run([str(py), "check.py"], capture_output=True, text=True, timeout=300,
+                       cwd=work)
+    assert s.returncode == 0, s.stderr[-2000:]
+    where, verdict = s.stdout.strip().splitlines()
+    assert where.startswith(site) and verdict == "True 3000"
+    bad = cli("run", "pmsm_seed", "--set", "run.duration_s=inf")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.netns
@@ -73,3 +141,19 @@ def test_an_unknown_scenario_name_lists_the_packaged_ones() -> None:
     r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "run", "pmsm_sed"],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and "packaged: pmsm_known" in r.stderr
+
+
+@pytest.mark.netns
+@needs_netns
+def test_sweep_json_is_the_summary_on_stdout(tmp_path: Path) -> None:
+    r = subprocess.run([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid",
+                        "controller.k_w2=140,100", "--set", "run.duration_s=0.2",
+                        "--out", str(tmp_path / "sw"), "--json"],
+                       capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode in (0, 1), r.stderr
+    summary = json.loads(r.stdout)  # stdout holds the JSON and nothing else
+    assert summary["runs"] == 2 and len(summary["rows"]) == 2
+    assert [row["run"] for row in summary["rows"]] == ["k_w2=140", "k_w2=100"]  # grid order
+    assert summary["runs_passed"] == sum(row["passed"] for row in summary["rows"])
+    csv_rows = (tmp_path / "sw" / "summary.csv").read_text().splitlines()
+    assert len(csv_rows) == 3
