@@ -328,6 +328,8 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
         )
     prepare_out(out, sc)
     host_realtime.check(sc)
+    # a bus that cannot be opened is the nodes' reason in one line, before any node starts
+    _link(sc, spec, lan, "emulator").close()
     t0 = time.monotonic()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     kids = _Children()

@@ -94,6 +94,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
         ["run", "pmsm_seed", "--bus", "udp_multicast:239.74.163.2,bogus=1"],
         ["run", "pmsm_seed", "--bus", "udp_multicast:239.74.163.2,link=python-can,bogus=1"],
         ["emulator", "pmsm_seed", "--bus", "socketcan:vcan9,bogus=1"],
+        # a bus that cannot be opened: the node's reason, once, from run itself
+        ["run", "pmsm_seed", "--bus", "socketcan:nosuchcan0"],
+        ["run", "pmsm_seed", "--bus", "udp_multicast:239.74.163.2,port=70000"],
     ],
 )
 def test_cli_user_errors_exit_2_with_one_line(args: list[str]) -> None:
