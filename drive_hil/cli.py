@@ -120,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the summary rows as JSON on stdout (for CI)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (it is shown on a terminal)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on a Dask cluster: a scheduler address (tcp://host:8786) or "
+                        "'local' for a LocalCluster here (needs drive-hil[cluster]; "
+                        "docs/cluster.md); default: the local pool of --jobs")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--bus", default="auto", help="bus spec for every run (default auto)")
     p.add_argument("--lan", action="store_true", help="allow udp_multicast onto the network")
@@ -159,7 +163,8 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
         from drive_hil.sweep import sweep
 
         rows = sweep(args.scenario, args.grid, args.sets, args.jobs, Path(args.out), args.bus,
-                     args.lan, progress=sys.stderr.isatty() and not args.no_progress)
+                     args.lan, progress=sys.stderr.isatty() and not args.no_progress,
+                     scheduler=args.scheduler)
         ok = sum(1 for r in rows if r.get("passed"))
         if args.json:
             print(dumps({"passed": ok == len(rows), "runs": len(rows), "runs_passed": ok,

@@ -2,24 +2,27 @@
 
 Every combination of the grids is one independent ``drive-hil run`` (its own two processes,
 its own private network namespace on udp_multicast, or its own node id on a shared
-socketcan bus), up to ``--jobs`` at a time. Each run writes DIR/<run>/report.json; the sweep
+socketcan bus), up to ``--jobs`` at a time, or as tasks on a Dask cluster (``--scheduler``,
+:mod:`drive_hil.cluster`). Each run writes DIR/<run>/report.json; the sweep
 writes DIR/summary.csv and DIR/summary.md, one row per run.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import itertools
 import json
 import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from drive_hil.errors import ConfigError
-from drive_hil.scenario import load_scenario, parse_override
+from drive_hil.scenario import load_scenario, parse_override, resolve_scenario
 
 
 def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
@@ -39,64 +42,122 @@ def run_name(combo: dict[str, str]) -> str:
     return "__".join(f"{k.split('.')[-1]}={v}" for k, v in combo.items()) or "base"
 
 
-def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out: Path,
-          bus: str, lan: bool, progress: bool = False) -> list[dict[str, Any]]:
+@dataclass(frozen=True)
+class Case:
+    """One run of a sweep, everything a worker needs (picklable: it travels to Dask
+    workers). ``scenario_text`` set: the worker writes it into the run folder and runs that
+    file (a worker on another machine has no copy of the client's scenario file)."""
+
+    index: int
+    name: str
+    combo: dict[str, str]
+    scenario: str
+    sets: tuple[str, ...]
+    run_dir: str
+    bus: str
+    lan: bool
+    scenario_text: str | None = None
+
+
+def run_case(case: Case) -> dict[str, Any]:
+    """Run one case as ``drive-hil run`` (its own two processes, its own namespace on
+    udp_multicast) and return its summary row; whatever happens, a row, never an exception."""
+    run_dir = Path(case.run_dir)
+    scenario = case.scenario
+    if case.scenario_text is not None:
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            # the same file name: a scenario without `name` is named after its file
+            scenario = str(run_dir / Path(case.scenario).name)
+            Path(scenario).write_text(case.scenario_text)
+        except OSError as exc:
+            return {"run": case.name, **case.combo, "exit_status": None, "passed": False,
+                    "problem": f"cannot write {run_dir}: {exc.strerror or exc}"}
+    cmd = [sys.executable, "-P", "-m", "drive_hil.cli", "run", scenario, "--out", str(run_dir),
+           "--no-plots", "--quiet", "--bus", case.bus]
+    if case.bus.startswith("socketcan"):
+        cmd += ["--set", f"run.axis={case.index % 8}"]  # runs on one bus stay apart by node id
+    for o in [*case.sets, *(f"{k}={v}" for k, v in case.combo.items())]:
+        cmd += ["--set", o]
+    if case.lan:
+        cmd.append("--lan")
+    t0 = time.monotonic()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    except subprocess.TimeoutExpired:  # run's own wall timeout failed: a row, not a crash
+        return {"run": case.name, **case.combo, "exit_status": None, "passed": False,
+                "problem": "no end after 3600 s"}
+    wall = time.monotonic() - t0
+    row: dict[str, Any] = {"run": case.name, **case.combo, "exit_status": proc.returncode,
+                           "wall_time_s": round(wall, 2)}
+    try:
+        rep = json.loads((run_dir / "report.json").read_text())
+    except (OSError, ValueError):
+        row["passed"] = False
+        row["problem"] = (proc.stderr.strip().splitlines() or ["no report"])[-1]
+        return row
+    row["passed"] = bool(rep.get("passed"))
+    tr = rep.get("tracking") or {}
+    row["speed_rms_error_rpm"] = tr.get("speed_rms_error_rpm")
+    row["speed_final_error_rpm"] = tr.get("speed_final_error_rpm")
+    row["torque_ripple"] = rep.get("torque_ripple")
+    for est_name, e in (rep.get("estimates") or {}).items():
+        row[f"{est_name}_rel_error"] = e.get("rel_error")
+    if rep.get("estimate_errors"):
+        row["estimate_error_norm"] = rep["estimate_errors"].get("relative_norm")
+    return row
+
+
+def plan(scenario: str, grid_items: list[str], sets: list[str], out: Path, bus: str,
+         lan: bool) -> list[Case]:
+    """Every combination of the grid, each validated before anything starts (a typo fails
+    at once, not after an hour of runs)."""
     grid = parse_grid(grid_items)
     keys = [k for k, _ in grid]
     combos = [dict(zip(keys, vals, strict=True))
               for vals in itertools.product(*(v for _, v in grid))]
-    # validate every combination before starting anything: a typo fails at once
     for combo in combos:
         over = [*sets, *(f"{k}={v}" for k, v in combo.items())]
         for o in over:
             parse_override(o)
         load_scenario(scenario, over)
-    out.mkdir(parents=True, exist_ok=True)
+    path = str(resolve_scenario(scenario))
+    return [Case(i, run_name(c), c, path, tuple(sets), str(out / run_name(c)), bus, lan)
+            for i, c in enumerate(combos)]
 
-    def one(index_combo: tuple[int, dict[str, str]]) -> dict[str, Any]:
-        index, combo = index_combo
-        name = run_name(combo)
-        run_dir = out / name
-        cmd = [sys.executable, "-P", "-m", "drive_hil.cli", "run", scenario, "--out", str(run_dir),
-               "--no-plots", "--quiet", "--bus", bus]
-        if bus.startswith("socketcan"):
-            cmd += ["--set", f"run.axis={index % 8}"]  # runs on one bus stay apart by node id
-        for o in [*sets, *(f"{k}={v}" for k, v in combo.items())]:
-            cmd += ["--set", o]
-        if lan:
-            cmd.append("--lan")
-        t0 = time.monotonic()
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
-        except subprocess.TimeoutExpired:  # run's own wall timeout failed: a row, not a crash
-            return {"run": name, **combo, "exit_status": None, "passed": False,
-                    "problem": "no end after 3600 s"}
-        wall = time.monotonic() - t0
-        row: dict[str, Any] = {"run": name, **combo, "exit_status": proc.returncode,
-                               "wall_time_s": round(wall, 2)}
-        try:
-            rep = json.loads((run_dir / "report.json").read_text())
-        except (OSError, ValueError):
-            row["passed"] = False
-            row["problem"] = (proc.stderr.strip().splitlines() or ["no report"])[-1]
-            return row
-        row["passed"] = bool(rep.get("passed"))
-        tr = rep.get("tracking") or {}
-        row["speed_rms_error_rpm"] = tr.get("speed_rms_error_rpm")
-        row["speed_final_error_rpm"] = tr.get("speed_final_error_rpm")
-        row["torque_ripple"] = rep.get("torque_ripple")
-        for est_name, e in (rep.get("estimates") or {}).items():
-            row[f"{est_name}_rel_error"] = e.get("rel_error")
-        if rep.get("estimate_errors"):
-            row["estimate_error_norm"] = rep["estimate_errors"].get("relative_norm")
-        return row
 
+def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out: Path,
+          bus: str, lan: bool, progress: bool = False,
+          scheduler: str | None = None) -> list[dict[str, Any]]:
+    """Run the grid on the local pool (``jobs`` at a time) or, with ``scheduler``, on a Dask
+    cluster (:mod:`drive_hil.cluster`); write summary.csv and summary.md; return the rows
+    in grid order."""
+    cases = plan(scenario, grid_items, sets, out, bus, lan)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create it: {exc.strerror or exc}") from exc
+    if scheduler is not None:
+        from drive_hil.cluster import run_on_dask
+
+        if scheduler != "local":  # workers elsewhere get the scenario itself, not a path
+            text = Path(cases[0].scenario).read_text(encoding="utf-8") if cases else ""
+            cases = [dataclasses.replace(c, scenario_text=text) for c in cases]
+        rows = run_on_dask(cases, scheduler, progress)
+    else:
+        rows = run_local(cases, jobs, progress)
+    write_summary(rows, out)
+    return rows
+
+
+def run_local(cases: list[Case], jobs: int, progress: bool) -> list[dict[str, Any]]:
+    """The cases in a local thread pool of ``drive-hil run`` subprocesses."""
     from tqdm import tqdm
 
-    rows: list[dict[str, Any] | None] = [None] * len(combos)
+    rows: list[dict[str, Any] | None] = [None] * len(cases)
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool, \
-            tqdm(total=len(combos), unit="run", disable=not progress, desc="sweep") as bar:
-        futures = {pool.submit(one, ic): ic[0] for ic in enumerate(combos)}
+            tqdm(total=len(cases), unit="run", disable=not progress, desc="sweep") as bar:
+        futures = {pool.submit(run_case, c): c.index for c in cases}
         passed = 0
         for fut in as_completed(futures):
             row = fut.result()
@@ -104,9 +165,7 @@ def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out:
             passed += bool(row.get("passed"))
             bar.update(1)
             bar.set_postfix(passed=passed)
-    done = [r for r in rows if r is not None]
-    write_summary(done, out)
-    return done
+    return [r for r in rows if r is not None]
 
 
 def write_summary(rows: list[dict[str, Any]], out: Path) -> None:

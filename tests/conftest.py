@@ -73,7 +73,16 @@ def _children() -> set[int]:
     for task in task_dir.iterdir() if task_dir.exists() else []:
         with contextlib.suppress(OSError):
             pids.update(int(p) for p in (task / "children").read_text().split())
-    return pids
+    return {p for p in pids if not _is_resource_tracker(p)}
+
+
+def _is_resource_tracker(pid: int) -> bool:
+    """multiprocessing's resource tracker (started by Dask's LocalCluster) lives as long as
+    the interpreter that started it, by design: not a leak."""
+    try:
+        return b"multiprocessing.resource_tracker" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
 
 
 @pytest.fixture(autouse=True)
