@@ -3,7 +3,9 @@ user file can shadow, --version, --mode, --json, provenance in the report."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import subprocess
 import sys
 import zipfile
@@ -157,3 +159,30 @@ def test_sweep_json_is_the_summary_on_stdout(tmp_path: Path) -> None:
     assert summary["runs_passed"] == sum(row["passed"] for row in summary["rows"])
     csv_rows = (tmp_path / "sw" / "summary.csv").read_text().splitlines()
     assert len(csv_rows) == 3
+
+
+@pytest.mark.netns
+@needs_netns
+def test_sweep_shows_a_progress_bar_on_a_terminal(tmp_path: Path) -> None:
+    import fcntl
+    import struct
+    import termios
+
+    master, slave = os.openpty()
+    # a terminal 120 columns wide (a fresh pty is 0 x 0, where tqdm draws nothing)
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
+    try:
+        proc = subprocess.run([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid",
+                               "run.seed=1,2", "--set", "run.duration_s=0.05",
+                               "--out", str(tmp_path / "sw")],
+                              stdout=subprocess.PIPE, stderr=slave, text=True, timeout=600)
+        os.close(slave)
+        seen = b""
+        with contextlib.suppress(OSError):  # EIO once the pty has no writer left
+            while chunk := os.read(master, 65536):
+                seen += chunk
+    finally:
+        os.close(master)
+    assert proc.returncode in (0, 1)
+    text = seen.decode(errors="replace")
+    assert "sweep" in text and "2/2" in text and "passed=" in text, text[-500:]
