@@ -52,16 +52,15 @@ def local_cluster(workers: int | None = None) -> Any:
 
 
 def run_on_dask(cases: list[Any], scheduler: str, progress: bool,
-                task: Callable[[Any], dict[str, Any]] | None = None,
+                task: Callable[[Any], dict[str, Any]],
                 workers: int | None = None) -> list[dict[str, Any]]:
-    """Run ``task(case)`` (default :func:`drive_hil.sweep.run_case`) for every case on the
-    cluster at ``scheduler`` (``local``: a LocalCluster here); the rows in grid order."""
+    """Run ``task(case)`` (the sweep's :func:`drive_hil.sweep.run_case`) for every case on
+    the cluster at ``scheduler`` (``local``: a LocalCluster here); the rows in grid order
+    (``case.index``)."""
     _, distributed = _dask()
     from tqdm import tqdm
 
-    from drive_hil.sweep import run_case
-
-    fn = task or run_case
+    fn = task
     cluster = local_cluster(workers) if scheduler == "local" else None
     try:
         client = distributed.Client(cluster if cluster is not None else scheduler,

@@ -143,7 +143,7 @@ def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out:
         if scheduler != "local":  # workers elsewhere get the scenario itself, not a path
             text = Path(cases[0].scenario).read_text(encoding="utf-8") if cases else ""
             cases = [dataclasses.replace(c, scenario_text=text) for c in cases]
-        rows = run_on_dask(cases, scheduler, progress)
+        rows = run_on_dask(cases, scheduler, progress, run_case)
     else:
         rows = run_local(cases, jobs, progress)
     write_summary(rows, out)

@@ -14,7 +14,7 @@ import pytest
 
 from drive_hil.errors import ConfigError, HilError
 from drive_hil.host import netns
-from drive_hil.sweep import Case
+from drive_hil.sweep import Case, run_case
 
 distributed = pytest.importorskip("distributed")
 
@@ -84,7 +84,7 @@ def test_workers_without_the_hil_resource_are_refused(tmp_path: Path) -> None:
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster, \
             pytest.raises(HilError, match=f"no worker offers the resource '{RESOURCE}'"):
-        run_on_dask(_cases(1, tmp_path), cluster.scheduler_address, False)
+        run_on_dask(_cases(1, tmp_path), cluster.scheduler_address, False, run_case)
 
 
 def test_an_unreachable_scheduler_is_one_line(tmp_path: Path) -> None:
@@ -100,4 +100,4 @@ def test_without_dask_the_error_says_what_to_install(monkeypatch: pytest.MonkeyP
                                                      tmp_path: Path) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed fails
     with pytest.raises(ConfigError, match=r"pip install 'drive-hil\[cluster\]'"):
-        run_on_dask(_cases(1, tmp_path), "local", False)
+        run_on_dask(_cases(1, tmp_path), "local", False, run_case)
