@@ -95,6 +95,13 @@ class RunConfig:
     #: the kernel: a lockstep round trip then pays no wake-up latency (measured in
     #: docs/performance.md). It costs CPU while the peer computes; 0 always sleeps.
     busy_poll_us: float = field(default=0.0, metadata={"min": 0.0, "max": 100000.0})
+    #: the wire contract: "classic" (dbc/drive.dbc, 8-byte frames) or "fd" (dbc/drive_fd.dbc:
+    #: one CAN FD SensorSample per sample and an FD command, bit rate switching on)
+    frame_format: str = field(default="classic", metadata=_choice("classic", "fd"))
+    #: the bus's nominal bit rate and (FD) data-phase bit rate [bit/s]: for the analysis
+    #: (drive-hil wcrt --scenario, docs/timing.md); a real adapter is configured with its own
+    bitrate: float = field(default=1_000_000.0, metadata=_pos() | {"max": 1_000_000.0})
+    data_bitrate: float = field(default=5_000_000.0, metadata=_pos() | {"max": 16_000_000.0})
 
 
 @dataclass(frozen=True)

@@ -51,7 +51,7 @@ PLANT_FAULTS = {"stuck_encoder": "encoder", "encoder_noise": "encoder",
 SENSOR_FAULTS = ("stuck_encoder", "encoder_noise", "encoder_offset", "current_sensor_gain",
                  "current_sensor_offset")
 
-SENSOR_MESSAGES = (Protocol.ENCODER, Protocol.CURRENTS, Protocol.STATUS)
+SENSOR_MESSAGES = (Protocol.ENCODER, Protocol.CURRENTS, Protocol.SENSOR, Protocol.STATUS)
 COMMAND_MESSAGES = (Protocol.COMMAND, Protocol.ESTIMATES, Protocol.REQUEST)
 
 
@@ -68,7 +68,7 @@ class FaultConfig:
     #: sensor (``encoder``, ``currents``) or ``plant`` for plant faults
     target: str = "sensor"
     start_s: float = field(default=0.0, metadata={"min": 0.0})
-    end_s: float = math.inf
+    end_s: float = field(default=math.inf, metadata={"min": 0.0, "unbounded": True})
     #: drop: per frame; corrupt, duplicate, reorder, wrong_counter, wrong_crc, delay: per frame
     probability: float = field(default=1.0, metadata={"min": 0.0, "max": 1.0})
     #: delay: how long a frame is held (wall time)
@@ -76,7 +76,8 @@ class FaultConfig:
     #: burst_loss: frames lost in one burst (below 15, the E2E counter's range)
     count: int = field(default=1, metadata={"min": 1, "max": 13})
     #: burst_loss: one burst every interval_s from start_s
-    interval_s: float = field(default=math.inf, metadata={"min": 0.0, "exclusive": True})
+    interval_s: float = field(default=math.inf,
+                              metadata={"min": 0.0, "exclusive": True, "unbounded": True})
     #: corrupt: XOR mask applied to payload byte ``byte``
     mask: int = field(default=0x10, metadata={"min": 1, "max": 255})
     byte: int = field(default=3, metadata={"min": 1, "max": 7})
@@ -93,7 +94,7 @@ class FaultConfig:
 
 def targets_of(f: FaultConfig) -> tuple[str, ...]:
     if f.target == "sensor":
-        return SENSOR_MESSAGES[:2]  # the periodic sensor frames
+        return SENSOR_MESSAGES[:3]  # the periodic sensor frames (classic or FD)
     if f.target == "command":
         return COMMAND_MESSAGES[:1]
     return (f.target,)

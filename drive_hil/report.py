@@ -83,11 +83,12 @@ def provenance(sc: Scenario) -> dict[str, Any]:
     from drive_hil import __version__
     from drive_hil.wire.protocol import Protocol, default_dbc_path
 
-    p = Protocol(sc.run.axis)
+    p = Protocol(sc.run.axis, frame_format=sc.run.frame_format)
     model = sc.controller_model()
     return {
         "drive_hil_version": __version__,
-        "dbc_sha256": _sha256(default_dbc_path()),
+        "dbc": default_dbc_path(sc.run.frame_format).name,
+        "dbc_sha256": _sha256(default_dbc_path(sc.run.frame_format)),
         "scenario_sha256": _sha256(sc.source) if sc.source else None,
         "overrides": list(sc.overrides),
         "motor": {"kind": sc.motor.kind, **dataclasses.asdict(sc.motor.params)},
@@ -100,7 +101,8 @@ def provenance(sc: Scenario) -> dict[str, Any]:
                     "angle": "mechanical, truncated to the last full count",
                     "current_resolution_a": float(
                         p.currents.message.get_signal_by_name("Current_a").scale)},
-        "timing": {"mode": sc.run.mode, "control_period_s": sc.run.control_period_s,
+        "timing": {"mode": sc.run.mode, "frame_format": sc.run.frame_format,
+                   "control_period_s": sc.run.control_period_s,
                    "status_period_s": sc.run.status_period_s, "substeps": sc.plant.substeps},
     }
 
@@ -112,7 +114,7 @@ def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | Non
     n = emu.get("rx_counters", {}).get("foreign_sender", 0)
     if n:
         out.append(f"another sender on axis {sc.run.axis}: {n} frames with the emulator's IDs "
-                   "(EncoderSample, PhaseCurrents, EmulatorStatus) that this emulator did not "
+                   "(its sensor frames, EmulatorStatus) that this emulator did not "
                    "send: is a second emulator on the bus?")
     n = (ctrl or {}).get("rx_rejected", {}).get("foreign_sender", 0)
     if n:
@@ -143,7 +145,8 @@ def build_report(
     e2e_all = {**c_e2e, **emu.get("e2e", {})}
     e2e_errors = sum(v.get("WRONGCRC", 0) + v.get("WRONGSEQUENCE", 0) + v.get("REPEATED", 0)
                      for v in e2e_all.values())
-    sensor_lost = sum(c_e2e.get(m, {}).get("lost", 0) for m in ("EncoderSample", "PhaseCurrents"))
+    sensor_lost = sum(c_e2e.get(m, {}).get("lost", 0)
+                      for m in ("EncoderSample", "PhaseCurrents", "SensorSample"))
     lost = emu["commands"]["lost"] + sensor_lost
     frames = {
         "tx": emu["frames"]["tx"] + (ctrl or {}).get("frames", {}).get("tx", 0),

@@ -21,7 +21,7 @@ from typing import Any
 from drive_hil import motors
 from drive_hil.config import MotorConfig, Scenario
 from drive_hil.errors import ConfigError
-from drive_hil.faults import validate_faults
+from drive_hil.faults import WIRE_FAULTS, validate_faults
 from drive_hil.wire.protocol import Protocol
 
 __all__ = ["Scenario", "apply_overrides", "load_scenario", "scenario_from_dict"]
@@ -227,7 +227,13 @@ def _motor(data: dict[str, Any]) -> MotorConfig:
 
 def _cross_check(sc: Scenario) -> None:
     r = sc.run
-    modulo = Protocol(r.axis).seq_modulo
+    proto = Protocol(r.axis, frame_format=r.frame_format)
+    modulo = proto.seq_modulo
+    for f in sc.faults:  # a wire fault's message must exist in this scenario's contract
+        if (f.kind in WIRE_FAULTS and f.target not in ("sensor", "command")
+                and f.target not in proto.by_id_name):
+            raise ConfigError(f"faults: target {f.target} is not a frame of the "
+                              f"{r.frame_format} wire contract ({', '.join(proto.by_id_name)})")
     if r.watchdog_periods * 2 >= modulo:
         raise ConfigError(f"run.watchdog_periods must stay below {modulo // 2} (the sequence "
                           f"numbers count modulo {modulo})")

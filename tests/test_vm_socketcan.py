@@ -39,11 +39,15 @@ def _vm_missing() -> str | None:
 @pytest.mark.timeout(1500)
 def test_socketcan_suite_in_vm(tmp_path: Path) -> None:
     out = tmp_path / "vmrun"
+    out_fd = tmp_path / "vmrun_fd"
     script = (
         f"{sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
         f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {tmp_path / 'pt'} && "
         f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed.toml --bus auto --no-plots "
-        f"--out {out}"
+        f"--out {out} && "
+        # the CAN FD wire contract on real vcan (MTU 72)
+        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed_fd.toml "
+        f"--bus socketcan:vcan0 --no-plots --set run.duration_s=0.3 --out {out_fd}"
     )
     env = {**os.environ}
     r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vm", "--rwdir", str(tmp_path),
@@ -55,3 +59,6 @@ def test_socketcan_suite_in_vm(tmp_path: Path) -> None:
     assert rep["bus"] == "socketcan:vcan0"
     assert rep["passed"] is True and rep["frames"]["lost"] == 0
     assert rep["tracking"]["speed_final_error_rpm"] < 1.0
+    fd = json.loads((out_fd / "report.json").read_text())
+    assert fd["bus"] == "socketcan:vcan0" and fd["provenance"]["dbc"] == "drive_fd.dbc"
+    assert fd["passed"] is True and fd["frames"]["lost"] == 0

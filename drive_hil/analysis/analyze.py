@@ -43,8 +43,20 @@ def e2e_p01_crc(data: np.ndarray, data_id: np.ndarray) -> np.ndarray:
     return crc
 
 
-def _signal_values(raw: np.ndarray, sig: Any) -> np.ndarray:
-    v = (raw >> np.uint64(sig.start)) & np.uint64((1 << sig.length) - 1)
+def _words(rows: np.ndarray) -> np.ndarray:
+    """(N, n) payload bytes as (N, ceil(n/8)) little-endian 64-bit words (FD payloads too)."""
+    n = rows.shape[1]
+    padded = np.zeros((rows.shape[0], -(-n // 8) * 8), dtype=np.uint8)
+    padded[:, :n] = rows
+    return padded.view("<u8")
+
+
+def _signal_values(words: np.ndarray, sig: Any) -> np.ndarray:
+    w, s = divmod(sig.start, 64)
+    v = words[:, w] >> np.uint64(s)
+    if s + sig.length > 64:  # the signal spans two words
+        v = v | (words[:, w + 1] << np.uint64(64 - s))
+    v = v & np.uint64((1 << sig.length) - 1)
     iv = v.astype(np.int64)
     if sig.is_signed:
         iv = np.where(iv >= (1 << (sig.length - 1)), iv - (1 << sig.length), iv)
@@ -178,7 +190,7 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
                 entry["max_gap_s"] = float(iv.max()) if iv.size else None
             else:
                 entry["cycle_violations"] = None
-            rows = data[sel, :8]
+            rows = data[sel, :max(8, m.length)]
             good_len = dlc[sel] == m.length
             sig_names = {s.name for s in m.signals}
             if {"E2E_CRC", "E2E_Counter"} <= sig_names:
@@ -186,8 +198,7 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
                 counter = (rows[:, 1] & 0x0F).astype(np.int64)
                 entry["e2e"] = _e2e_states(counter, crc_good)
             entry["wrong_length"] = int((~good_len).sum())
-            raw = rows.astype(np.uint64) << (np.arange(8, dtype=np.uint64) * np.uint64(8))
-            raw64 = np.bitwise_or.reduce(raw, axis=1)
+            raw64 = _words(rows)
             ranges = {}
             mux_sig = next((s for s in m.signals if s.is_multiplexer), None)
             mux_vals = _signal_values(raw64, mux_sig) if mux_sig is not None else None
@@ -217,6 +228,9 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
     for axis in range(AXIS_MASK + 1):
         enc = streams.get(("EncoderSample", axis))
         cur = streams.get(("PhaseCurrents", axis))
+        fd_sample = streams.get(("SensorSample", axis))
+        if enc is None and fd_sample is not None:  # FD: one frame is both
+            enc = cur = fd_sample
         cmd = streams.get(("VoltageCommand", axis))
         if enc is None or cur is None or cmd is None:
             continue

@@ -24,7 +24,9 @@ def add_parsers(sub: Any, epilog: str) -> None:
                        "(BLF, ASC, candump -L .log, CSV, MF4, TRC), from drive-hil or any "
                        "other tool.", epilog=epilog)
     p.add_argument("log", help="the log file")
-    p.add_argument("--dbc", default=None, help="DBC file (default dbc/drive.dbc)")
+    p.add_argument("--dbc", default=None,
+                   help="DBC file (default dbc/drive.dbc, or dbc/drive_fd.dbc for a log with "
+                        "CAN FD frames)")
     p.add_argument("--bitrate", type=positive_float, default=1_000_000,
                    help="nominal bitrate [bit/s]")
     p.add_argument("--data-bitrate", type=positive_float, default=None,
@@ -53,7 +55,15 @@ def add_parsers(sub: Any, epilog: str) -> None:
                        "CAN schedulability analysis (Davis, Burns, Bril, Lukkien 2007), with "
                        "worst-case bit stuffing.", epilog=epilog)
     p.add_argument("--dbc", default=None, help="DBC file (default dbc/drive.dbc)")
-    p.add_argument("--bitrate", type=positive_float, default=1_000_000, help="bitrate [bit/s]")
+    p.add_argument("--bitrate", type=positive_float, default=None,
+                   help="(nominal) bitrate [bit/s] (default: the scenario's run.bitrate, "
+                        "else 1000000)")
+    p.add_argument("--data-bitrate", type=positive_float, default=None,
+                   help="CAN FD data-phase bitrate [bit/s] (default: the scenario's "
+                        "run.data_bitrate for an FD scenario, else the nominal)")
+    p.add_argument("--fd", action="store_true",
+                   help="the FD wire contract (dbc/drive_fd.dbc); --scenario takes it from "
+                        "run.frame_format")
     p.add_argument("--axes", type=int, default=1, help="drives on the bus (1..8, default 1)")
     p.add_argument("--jitter-us", type=nonneg_float, default=0.0,
                    help="queuing jitter of every message")
@@ -78,33 +88,43 @@ def message_set(db: Any, axes: int, jitter_s: float, periods: dict[str, float] |
         for a in range(axes):
             name = m.name if axes == 1 else f"{m.name}/axis{a}"
             msgs.append(WcrtMessage(name, m.frame_id | a, m.length, period, jitter_s,
-                                    extended=m.is_extended_frame))
+                                    extended=m.is_extended_frame, fd=bool(m.is_fd)))
     return msgs
 
 
-def scenario_periods(path: str) -> dict[str, float]:
+def scenario_periods(path: str) -> tuple[dict[str, float], Any]:
+    """The periods of the frames a scenario sends, and its run table."""
     from drive_hil.scenario import load_scenario
 
     sc = load_scenario(path)
     cp = sc.run.control_period_s
     est = sc.controller.estimate
-    periods = {"VoltageCommand": cp, "EncoderSample": cp, "PhaseCurrents": cp,
+    sensors = (("SensorSample",) if sc.run.frame_format == "fd"
+               else ("EncoderSample", "PhaseCurrents"))
+    periods = {"VoltageCommand": cp, **dict.fromkeys(sensors, cp),
                "EmulatorStatus": sc.run.status_period_s}
     if est.load or est.flux or est.resistance:  # no estimator: the frame is never sent
         periods["ControllerEstimates"] = est.publish_period_s
-    return periods
+    return periods, sc.run
 
 
 def run_wcrt(args: argparse.Namespace) -> int:
-    db = load_database(args.dbc)
-    periods = scenario_periods(args.scenario) if args.scenario else None
-    res = analyse(message_set(db, args.axes, args.jitter_us * 1e-6, periods), args.bitrate)
+    periods, run = scenario_periods(args.scenario) if args.scenario else (None, None)
+    fd = args.fd or (run is not None and run.frame_format == "fd")
+    bitrate = args.bitrate or (run.bitrate if run is not None else 1_000_000.0)
+    data_bitrate = args.data_bitrate or (run.data_bitrate if run is not None and fd else None)
+    db = load_database(args.dbc, "fd" if fd else "classic")
+    res = analyse(message_set(db, args.axes, args.jitter_us * 1e-6, periods), bitrate,
+                  data_bitrate=data_bitrate if fd else None)
     res["axes"] = args.axes
+    res["frame_format"] = "fd" if fd else "classic"
     if args.json:
         print(dumps(res))
     else:
         verdict = "schedulable" if res["schedulable"] else "NOT schedulable"
-        print(f"bitrate {args.bitrate / 1e3:.0f} kbit/s, {args.axes} axis(es), utilization "
+        rate = (f"CAN FD {bitrate / 1e3:.0f} kbit/s / {(data_bitrate or bitrate) / 1e6:g} "
+                f"Mbit/s data" if fd else f"bitrate {bitrate / 1e3:.0f} kbit/s")
+        print(f"{rate}, {args.axes} axis(es), utilization "
               f"{res['utilization']:.3f}: {verdict}")
         print(f"  {'message':<28} {'id':>6} {'period us':>10} {'C us':>8} {'WCRT us':>10}")
         for name, m in res["messages"].items():
@@ -130,10 +150,11 @@ def run_analyze(args: argparse.Namespace) -> int:
     from drive_hil.analysis.logs import read_log
 
     thresholds = [parse_threshold(x) for x in args.fail_on]
-    db = load_database(args.dbc)
     fr = read_log(args.log)
     if len(fr) == 0:
         raise ConfigError(f"{args.log}: the log holds no frames")
+    # no --dbc: the FD wire contract for a log with FD frames, else the classic one
+    db = load_database(args.dbc, "fd" if args.dbc is None and fr.fd.any() else "classic")
     cyc = args.cycle_us * 1e-6 if args.cycle_us else None
     res = analyze(fr, db, args.bitrate, args.data_bitrate, args.cycle_tolerance,
                   args.deadline_us * 1e-6 if args.deadline_us else None, cyc)
@@ -142,10 +163,12 @@ def run_analyze(args: argparse.Namespace) -> int:
         axes = sorted({int(m["id"]) & 7 for m in res["messages"].values()}) or [0]
         present = {name.split("/")[0] for name in res["messages"]}
         periods = {m.name: (cyc if cyc and m.name in ("VoltageCommand", "EncoderSample",
-                                                       "PhaseCurrents") else None)
+                                                       "PhaseCurrents", "SensorSample")
+                            else None)
                    or cycle_time_s(m) for m in db.messages if m.name in present}
         w = analyse(message_set(db, max(axes) + 1, args.jitter_us * 1e-6,
-                                {k: v for k, v in periods.items() if v}), args.bitrate)
+                                {k: v for k, v in periods.items() if v}), args.bitrate,
+                    data_bitrate=args.data_bitrate)
         res["wcrt"] = {"utilization": w["utilization"], "schedulable": w["schedulable"]}
         order = np.argsort(fr.t)
         ts, ids = fr.t[order], fr.id[order]

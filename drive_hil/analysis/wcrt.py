@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any
 
-from drive_hil.analysis.bits import worst_case_bits
+from drive_hil.analysis.bits import fd_worst_case_bits, worst_case_bits
 
 EPS = 1e-12
 
@@ -36,10 +36,18 @@ class WcrtMessage:
     deadline_s: float | None = None  # default: the period
     extended: bool = False
     c_s: float | None = None  # default: worst-case frame time at the bitrate
+    fd: bool = False  # a CAN FD frame with bit rate switching
 
 
-def frame_time_s(n_bytes: int, bitrate: float, extended: bool = False) -> float:
-    return worst_case_bits(n_bytes, extended) / bitrate
+def frame_time_s(n_bytes: int, bitrate: float, extended: bool = False, fd: bool = False,
+                 data_bitrate: float | None = None) -> float:
+    """Worst-case transmission time: a classic frame at ``bitrate``, or an FD frame whose
+    arbitration phase runs at ``bitrate`` and data phase (from BRS to the CRC delimiter) at
+    ``data_bitrate``."""
+    if not fd:
+        return worst_case_bits(n_bytes, extended) / bitrate
+    nominal, data = fd_worst_case_bits(n_bytes, extended)
+    return nominal / bitrate + data / (data_bitrate or bitrate)
 
 
 def _ceil(x: float) -> int:
@@ -48,17 +56,19 @@ def _ceil(x: float) -> int:
 
 
 def analyse(messages: list[WcrtMessage], bitrate: float,
-            max_busy_s: float | None = None) -> dict[str, Any]:
-    if bitrate <= 0:
+            max_busy_s: float | None = None, data_bitrate: float | None = None
+            ) -> dict[str, Any]:
+    if bitrate <= 0 or (data_bitrate is not None and data_bitrate <= 0):
         raise ValueError("bitrate must be positive")
-    tau = 1.0 / bitrate
-    msgs = [m if m.c_s is not None else replace(m, c_s=frame_time_s(m.dlc, bitrate, m.extended))
-            for m in messages]
+    tau = 1.0 / bitrate  # eq. 9's bit time: arbitration runs at the nominal rate
+    msgs = [m if m.c_s is not None else replace(m, c_s=frame_time_s(
+        m.dlc, bitrate, m.extended, m.fd, data_bitrate)) for m in messages]
     # CAN arbitration: lower identifier wins; extended ids compare by their 11-bit base first
     msgs.sort(key=lambda m: ((m.id >> 18) if m.extended else m.id, m.extended, m.id))
     util = float(sum((m.c_s or 0.0) / m.period_s for m in msgs))
     cap = max_busy_s if max_busy_s is not None else 1000.0 * max(m.period_s for m in msgs)
-    out: dict[str, Any] = {"bitrate": bitrate, "utilization": util, "messages": {}}
+    out: dict[str, Any] = {"bitrate": bitrate, "data_bitrate": data_bitrate,
+                           "utilization": util, "messages": {}}
     schedulable = util <= 1.0
     for i, m in enumerate(msgs):
         c = float(m.c_s)  # type: ignore[arg-type]
@@ -71,7 +81,8 @@ def analyse(messages: list[WcrtMessage], bitrate: float,
         ok = r is not None and r <= deadline + EPS
         schedulable = schedulable and ok
         out["messages"][m.name] = {
-            "id": m.id, "dlc": m.dlc, "period_s": m.period_s, "jitter_s": m.jitter_s,
+            "id": m.id, "dlc": m.dlc, "fd": m.fd, "period_s": m.period_s,
+            "jitter_s": m.jitter_s,
             "deadline_s": deadline, "c_s": c, "blocking_s": blocking, "wcrt_s": r,
             "schedulable": ok,
         }

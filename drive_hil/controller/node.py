@@ -103,10 +103,13 @@ class ControllerNode:
     def __init__(self, scenario: Scenario, bus: can.BusABC | FrameLink, stage: ControlStage,
                  clock: Clock | None = None) -> None:
         self.sc = sc = scenario
-        self.link = as_link(bus)
+        fd = sc.run.frame_format == "fd"
+        self.link = as_link(bus, fd=fd)
         self.clock = clock or MonotonicClock()
         self.stage = stage
-        self.proto = p = Protocol(sc.run.axis)
+        self.proto = p = Protocol(sc.run.axis, frame_format=sc.run.frame_format)
+        # frames this node never takes: FD ones too, unless the wire contract is FD
+        self.foreign = FLAG_EXTENDED if fd else FLAG_EXTENDED | FLAG_FD
         if sc.run.receive_filters:  # as early as the node knows its IDs
             self.link.set_filters(p.controller_rx_ids())
         self.dt = sc.run.control_period_s
@@ -122,14 +125,14 @@ class ControllerNode:
         enc, cur, st = p.encoder.index, p.currents.index, p.status.index
         self.i_seq, self.i_angle, self.i_speed = (enc["SampleSeq"], enc["RotorAngle"],
                                                   enc["RotorSpeed"])
-        self.i_seq_low = cur["SampleSeqLow"]
+        self.i_seq_low = cur["SampleSeq" if p.fd else "SampleSeqLow"]
         self.i_currents = (cur["Current_a"], cur["Current_b"], cur["Current_c"])
         self.i_state, self.i_fault = st["DriveState"], st["FaultCode"]
         self.volt_limits = [p.command.limits[f"Voltage_{ph}"] for ph in "abc"]
         self.own_ids = {p.command.frame_id, p.estimates.frame_id, p.request.frame_id}
         self.other_ids = p.all_axes_ids() - set(p.by_id)
-        self.checks = {p.encoder.frame_id: (p.encoder.check, p.ENCODER),
-                       p.currents.frame_id: (p.currents.check, p.CURRENTS),
+        self.checks = {p.encoder.frame_id: (p.encoder.check, p.encoder.name),
+                       p.currents.frame_id: (p.currents.check, p.currents.name),
                        p.status.frame_id: (p.status.check, p.STATUS)}
         self._counters = dict.fromkeys(p.codecs, 0)
         self._counters[p.ESTIMATES] = 0
@@ -218,10 +221,10 @@ class ControllerNode:
         tm = sc.timing
         p = self.proto
         self.e2e = {name: E2EReceiver(max_delta_counter=3)
-                    for name in (p.ENCODER, p.CURRENTS, p.STATUS)}
+                    for name in (*p.sensor_names, p.STATUS)}
         self.monitors = {name: CycleMonitor(cyc, tm.rel_tolerance, tm.abs_min_s, tm.abs_max_s,
                                             tm.timeout_cycles)
-                         for name, cyc in ((p.ENCODER, dt), (p.CURRENTS, dt),
+                         for name, cyc in (*((n, dt) for n in p.sensor_names),
                                            (p.STATUS, sc.run.status_period_s))}
         self.rejected = {"unknown_id": 0, "other_axis": 0, "wrong_length": 0, "wrong_crc": 0,
                          "out_of_range": 0, "e2e_sequence": 0, "error_or_remote": 0,
@@ -303,7 +306,7 @@ class ControllerNode:
             self.rejected["error_or_remote"] += 1
             return
         entry = self.checks.get(fid)
-        if entry is None or flags & (FLAG_EXTENDED | FLAG_FD):
+        if entry is None or flags & self.foreign:
             self.rejected["other_axis" if fid in self.other_ids else "unknown_id"] += 1
             return
         self.last_heard = now
@@ -317,6 +320,9 @@ class ControllerNode:
         if name == Protocol.STATUS:
             if values is not None:
                 self._on_status(values, now)
+        elif name == Protocol.SENSOR:  # FD: the whole sample in one frame
+            if values is not None:  # else rejected (corrupt, repeated, out of sequence)
+                self._control(values, values)
         elif name == Protocol.ENCODER:
             if values is not None:  # else rejected (corrupt, repeated, out of sequence)
                 if self.pending is not None:  # its currents never came

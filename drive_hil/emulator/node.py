@@ -51,6 +51,7 @@ from drive_hil.units import RPM, TWO_PI
 from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, accept
 from drive_hil.wire.frames import (
     FLAG_ERROR,
+    FLAG_FD,
     FLAG_REMOTE,
     FOREIGN,
     Frame,
@@ -177,10 +178,13 @@ class EmulatorNode:
                  clock: Clock | None = None, progress: bool = False,
                  recorder: MemoryRecorder | StreamRecorder | None = None) -> None:
         self.sc = scenario
-        self.link = as_link(bus)
+        fd = scenario.run.frame_format == "fd"
+        self.link = as_link(bus, fd=fd)
         self.clock = clock or MonotonicClock()
         self.progress = progress
-        self.proto = p = Protocol(scenario.run.axis)
+        self.proto = p = Protocol(scenario.run.axis, frame_format=scenario.run.frame_format)
+        # frames this node never takes: FD ones too, unless the wire contract is FD
+        self.foreign = FOREIGN & ~FLAG_FD if fd else FOREIGN
         self.S, self.F = p.drive_state, p.fault_code
         self.plant = plant
         self.load = LoadProfile(scenario.load, scenario.run.seed)
@@ -203,6 +207,9 @@ class EmulatorNode:
         ci = p.command.index
         self.i_answers, self.i_enable = ci["AnswersSeq"], ci["OutputEnable"]
         self.i_volts = (ci["Voltage_a"], ci["Voltage_b"], ci["Voltage_c"])
+        if p.fd:
+            self.v_dc_wire = p.encoder.clamp("DcLinkVoltage", self.v_dc)
+            self.sample_time_max = p.encoder.limits["SampleTime"][1]
         status = p.status
         self.sim_time_max = status.limits["SimTime"][1]
         self.missed_max = int(status.limits["MissedCommands"][1])
@@ -267,10 +274,15 @@ class EmulatorNode:
             counts, currents = self.plant_faults.sensors(t, counts, res, modulo, (i_a, i_b, i_c))
             i_a, i_b, i_c = currents
         speed = p.encoder.clamp("RotorSpeed", omega)
-        self._send(p.ENCODER, seq, counts * res, speed, 0)
         cur = p.currents
-        self._send(p.CURRENTS, seq & p.seq_low_mask, cur.clamp("Current_a", i_a),
-                   cur.clamp("Current_b", i_b), cur.clamp("Current_c", i_c))
+        currents = (cur.clamp("Current_a", i_a), cur.clamp("Current_b", i_b),
+                    cur.clamp("Current_c", i_c))
+        if p.fd:  # one FD frame: the encoder, the currents, the DC link and the sample time
+            self._send(p.SENSOR, seq, counts * res, speed, 0, *currents, self.v_dc_wire,
+                       min(t, self.sample_time_max))
+            return
+        self._send(p.ENCODER, seq, counts * res, speed, 0)
+        self._send(p.CURRENTS, seq & p.seq_low_mask, *currents)
 
     def _send_status(self, sim_time: float) -> None:
         self._send(self.proto.STATUS, int(self.state), int(self.fault),
@@ -281,7 +293,7 @@ class EmulatorNode:
     def _classify(self, frame: Frame) -> tuple[float, ...] | None:
         """A valid VoltageCommand of this axis, or None (anything else is counted)."""
         ts, fid, data, flags = frame
-        if fid in self.own_ids and not flags & FOREIGN:
+        if fid in self.own_ids and not flags & self.foreign:
             if self.sent_frames.sent(fid, data):
                 self.rx.own_echo += 1  # udp_multicast loops our own frames back
             else:
@@ -293,7 +305,7 @@ class EmulatorNode:
         if flags & (FLAG_ERROR | FLAG_REMOTE):
             self.rx.error_or_remote += 1
             return None
-        if flags & FOREIGN:
+        if flags & self.foreign:
             self.rx.unknown_id += 1
             return None
         if fid == self.est_id:

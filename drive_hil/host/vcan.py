@@ -39,7 +39,9 @@ def vcan_up(name: str = "vcan0", txqueuelen: int = 1000) -> None:
             why = (r2.stderr or "").strip() or (r.stderr.strip() if r else "")
             raise HilError(f"cannot create {name}: {why or 'no vcan support in this kernel'} "
                            "(without CAN in the kernel, use drive-hil vm)")
+    # mtu 72: CAN FD frames (CANFD_MTU); the FD wire contract needs it
     for cmd in (["ip", "link", "set", name, "txqueuelen", str(txqueuelen)],
+                ["ip", "link", "set", name, "mtu", "72"],
                 ["ip", "link", "set", "up", name]):
         r3 = _run(cmd)
         if r3.returncode != 0:

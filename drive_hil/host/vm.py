@@ -70,6 +70,7 @@ def guest_script(cmd: list[str], cwd: str, env: dict[str, str], txqueuelen: int 
     return (
         "set -e; modprobe vcan; modprobe can-raw; "
         f"ip link add vcan0 type vcan; ip link set vcan0 txqueuelen {txqueuelen}; "
+        "ip link set vcan0 mtu 72; "  # CAN FD frames (CANFD_MTU)
         "ip link set up vcan0; ip link set lo up; "
         f"{exports}cd {shlex.quote(cwd)}; set +e; {shlex.join(cmd)}"
     )

@@ -174,9 +174,10 @@ def frame_of(msg: can.Message) -> Frame:
     return msg.timestamp, msg.arbitration_id, bytes(msg.data), flags
 
 
-def as_link(bus: can.BusABC | FrameLink) -> FrameLink:
-    """A python-can bus wrapped in a :class:`BusLink`; a frame link as it is."""
-    return BusLink(bus) if isinstance(bus, can.BusABC) else bus
+def as_link(bus: can.BusABC | FrameLink, fd: bool = False) -> FrameLink:
+    """A python-can bus wrapped in a :class:`BusLink` (``fd``: frames longer than 8 bytes
+    go out as CAN FD frames with bit rate switching); a frame link as it is."""
+    return BusLink(bus, fd=fd) if isinstance(bus, can.BusABC) else bus
 
 
 class SentFrames:

@@ -42,13 +42,22 @@ AXIS_MASK = MAX_AXES - 1
 E2E_SIGNALS = ("E2E_CRC", "E2E_Counter")
 
 
-def default_dbc_path() -> Path:
-    """``DRIVE_HIL_DBC`` where set, else the DBC shipped inside the package (the repository's
-    dbc/drive.dbc), found with importlib.resources wherever drive-hil is installed."""
-    env = os.environ.get("DRIVE_HIL_DBC")
+#: run.frame_format -> the DBC of that wire contract, and the variable that overrides it
+FRAME_FORMATS = {"classic": ("drive.dbc", "DRIVE_HIL_DBC"),
+                 "fd": ("drive_fd.dbc", "DRIVE_HIL_DBC_FD")}
+
+
+def default_dbc_path(frame_format: str = "classic") -> Path:
+    """``DRIVE_HIL_DBC`` (``DRIVE_HIL_DBC_FD`` for CAN FD) where set, else the DBC shipped
+    inside the package (the repository's dbc/drive.dbc or dbc/drive_fd.dbc), found with
+    importlib.resources wherever drive-hil is installed."""
+    if frame_format not in FRAME_FORMATS:
+        raise ConfigError(f"frame format {frame_format!r} is not one of classic, fd")
+    name, var = FRAME_FORMATS[frame_format]
+    env = os.environ.get(var)
     if env:
         return Path(env)
-    return Path(str(importlib.resources.files("drive_hil") / "data" / "dbc" / "drive.dbc"))
+    return Path(str(importlib.resources.files("drive_hil") / "data" / "dbc" / name))
 
 
 @cache
@@ -59,8 +68,9 @@ def _load_cached(path: str) -> cantools.database.can.Database:
     return db
 
 
-def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
-    p = Path(path) if path is not None else default_dbc_path()
+def load_database(path: str | Path | None = None,
+                  frame_format: str = "classic") -> cantools.database.can.Database:
+    p = Path(path) if path is not None else default_dbc_path(frame_format)
     if not p.is_file():
         raise ConfigError(f"DBC file not found: {p}")
     try:
@@ -280,11 +290,17 @@ class MuxCodec:
 
 
 class Protocol:
-    """The message set of one axis: codecs by name, and classification of received IDs."""
+    """The message set of one axis: codecs by name, and classification of received IDs.
+
+    ``frame_format`` "classic" reads dbc/drive.dbc (EncoderSample and PhaseCurrents, 8-byte
+    frames); "fd" reads dbc/drive_fd.dbc, whose one CAN FD SensorSample carries both: there
+    :attr:`encoder` and :attr:`currents` are that one codec (the signals keep their names).
+    """
 
     COMMAND = "VoltageCommand"
     ENCODER = "EncoderSample"
     CURRENTS = "PhaseCurrents"
+    SENSOR = "SensorSample"
     STATUS = "EmulatorStatus"
     ESTIMATES = "ControllerEstimates"
     REQUEST = "DriveRequest"
@@ -299,11 +315,13 @@ class Protocol:
         ("ControllerEstimates", "EstimateSet"): (),
     }
 
-    def __init__(self, axis: int = 0, dbc: str | Path | None = None) -> None:
+    def __init__(self, axis: int = 0, dbc: str | Path | None = None,
+                 frame_format: str = "classic") -> None:
         if not 0 <= axis < MAX_AXES:
             raise ConfigError(f"axis must be within 0..{MAX_AXES - 1}, got {axis}")
         self.axis = axis
-        self.db = load_database(dbc)
+        self.fd = frame_format == "fd"
+        self.db = load_database(dbc, frame_format)
         self.codecs: dict[str, Codec] = {}
         self.mux_codecs: dict[str, MuxCodec] = {}
         for m in self.db.messages:
@@ -313,15 +331,20 @@ class Protocol:
                 self.mux_codecs[m.name] = MuxCodec(m, m.frame_id | axis)
             else:
                 self.codecs[m.name] = Codec(m, m.frame_id | axis)
-        for name in (self.COMMAND, self.ENCODER, self.CURRENTS, self.STATUS, self.ESTIMATES,
-                     self.REQUEST):
+        sensors = (self.SENSOR,) if self.fd else (self.ENCODER, self.CURRENTS)
+        for name in (self.COMMAND, *sensors, self.STATUS, self.ESTIMATES, self.REQUEST):
             if name not in self.codecs and name not in self.mux_codecs:
-                raise ConfigError(f"DBC lacks the message {name}")
+                raise ConfigError(f"DBC lacks the message {name}"
+                                  + (" (run.frame_format fd needs the FD DBC)" if self.fd
+                                     else ""))
         self.by_id: dict[int, Codec | MuxCodec] = {c.frame_id: c for c in self.codecs.values()}
         self.by_id.update({c.frame_id: c for c in self.mux_codecs.values()})
+        self.by_id_name = {c.name: c.frame_id for c in self.by_id.values()}
         self.command = self.codecs[self.COMMAND]
-        self.encoder = self.codecs[self.ENCODER]
-        self.currents = self.codecs[self.CURRENTS]
+        #: the frames that carry a sample, in the order the emulator sends them
+        self.sensor_names: tuple[str, ...] = sensors
+        self.encoder = self.codecs[sensors[0]]
+        self.currents = self.codecs[sensors[-1]]
         self.status = self.codecs[self.STATUS]
         self.estimates = self.mux_codecs[self.ESTIMATES]
         self.request = self.codecs[self.REQUEST]
@@ -334,11 +357,13 @@ class Protocol:
         self.output_enable: Any = enums["VoltageCommand", "OutputEnable"]
         self.estimate_set: Any = enums["ControllerEstimates", "EstimateSet"]
         # sequence moduli and the encoder's resolution, from the signals' lengths and scales
-        self.seq_modulo = 1 << self._signal(self.ENCODER, "SampleSeq").length
+        self.seq_modulo = 1 << self._signal(self.encoder.name, "SampleSeq").length
         if 1 << self._signal(self.COMMAND, "AnswersSeq").length != self.seq_modulo:
             raise ConfigError("DBC: AnswersSeq and SampleSeq must have the same length")
-        self.seq_low_mask = (1 << self._signal(self.CURRENTS, "SampleSeqLow").length) - 1
-        angle = self._signal(self.ENCODER, "RotorAngle")
+        # classic: PhaseCurrents carries SampleSeq's low bits; FD: one frame, the whole number
+        self.seq_low_mask = (self.seq_modulo - 1 if self.fd else
+                             (1 << self._signal(self.CURRENTS, "SampleSeqLow").length) - 1)
+        angle = self._signal(self.encoder.name, "RotorAngle")
         self.encoder_counts = 1 << angle.length
         self.angle_resolution = float(angle.scale)
 
@@ -358,7 +383,8 @@ class Protocol:
 
     def controller_rx_ids(self) -> tuple[int, ...]:
         """What a controller of this axis receives (``run.receive_filters``)."""
-        return (self.encoder.frame_id, self.currents.frame_id, self.status.frame_id)
+        return tuple(dict.fromkeys((self.encoder.frame_id, self.currents.frame_id,
+                                    self.status.frame_id)))
 
     def all_axes_ids(self) -> set[int]:
         return {m.frame_id | a for m in self.db.messages for a in range(MAX_AXES)}

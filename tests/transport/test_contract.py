@@ -16,7 +16,7 @@ import can
 import pytest
 
 from drive_hil.wire.bus import open_bus, open_link
-from drive_hil.wire.frames import Frame, FrameLink
+from drive_hil.wire.frames import FLAG_FD, Frame, FrameLink
 from drive_hil.wire.protocol import Protocol
 
 from ..helpers import run_nodes
@@ -79,6 +79,27 @@ def test_every_message_crosses_the_bus_intact(pair: tuple[FrameLink, FrameLink],
         assert abs(got[0] - time.time()) < 5.0  # a wall-clock timestamp
         status, decoded = codec.check(got[2])
         assert status == "ok" and decoded is not None
+
+
+def test_fd_frames_cross_the_bus_intact(link_spec: str) -> None:
+    """The FD wire contract: 20- and 12-byte CAN FD frames, delivered as FD frames."""
+    a = open_link(link_spec, fd=True)
+    b = open_link(link_spec, fd=True)
+    try:
+        _drain(b)
+        proto = Protocol(0, frame_format="fd")
+        for codec in proto.codecs.values():
+            values = [codec.limits[n][1] for n in codec.payload_signals]
+            data = codec.pack(3, *values)
+            assert len(data) > 8
+            a.send(codec.frame_id, bytes(data))
+            got = _recv_from(b, {codec.frame_id})
+            assert got is not None, f"{codec.name} did not arrive"
+            assert got[2] == bytes(data) and got[3] & FLAG_FD, got
+            assert codec.check(got[2])[0] == "ok"
+    finally:
+        a.close()
+        b.close()
 
 
 def test_a_burst_keeps_its_order(pair: tuple[FrameLink, FrameLink]) -> None:
