@@ -128,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default="auto", help="bus spec for every run (default auto)")
     p.add_argument("--lan", action="store_true", help="allow udp_multicast onto the network")
 
+    p = sub.add_parser("dbc", help="the wire contract (DBC) with a scenario's cycle times",
+                       description="Write the DBC of a scenario's wire contract (classic or "
+                       "FD) with its true cycle times: GenMsgCycleTime in whole ms where the "
+                       "period is one, else 0, and GenMsgCycleTimeUs exact (docs/protocol.md).",
+                       epilog=EPILOG)
+    p.add_argument("--scenario", default=None,
+                   help="scenario file or packaged name (default: the shipped DBC as it is)")
+    p.add_argument("-o", "--output", default=None, metavar="FILE",
+                   help="write here (default: standard output)")
+
     from drive_hil.analysis.cli import add_parsers
 
     add_parsers(sub, EPILOG)
@@ -173,6 +183,20 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"drive-hil: sweep {ok}/{len(rows)} passed -> "
                   f"{Path(args.out) / 'summary.md'}")
         return 0 if ok == len(rows) else 1
+    if args.command == "dbc":
+        from drive_hil.dbcout import write_dbc
+        from drive_hil.scenario import load_scenario
+        from drive_hil.wire.protocol import default_dbc_path
+
+        if args.scenario is None:
+            text = default_dbc_path().read_text()
+            if args.output:
+                Path(args.output).write_text(text)
+            else:
+                sys.stdout.write(text)
+            return 0
+        sys.stdout.write(write_dbc(load_scenario(args.scenario), args.output))
+        return 0
     if args.command == "scenarios":
         from drive_hil.scenario import load_scenario, packaged_scenarios
 
