@@ -186,7 +186,10 @@ def _report(sc: Scenario, bus: can.BusABC, emu: Any, ctrl: Any,
     from drive_hil.report import build_report
     from drive_hil.runner import REPORT_JSON, write_json
 
-    problems = [] if emu.exit_reason == "finished" else [f"emulator ended: {emu.exit_reason}"]
+    safe = emu.safe_state
+    problems = [] if emu.exit_reason == "finished" else [
+        f"emulator ended: {emu.exit_reason}"
+        + (f" ({safe['reason']})" if safe.get("entered") and safe.get("reason") else "")]
     if ctrl is not None and ctrl.exit_reason != "finished":
         problems.append(f"controller ended: {ctrl.exit_reason}")
     trace = emu.trace

@@ -128,6 +128,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default="auto", help="bus spec for every run (default auto)")
     p.add_argument("--lan", action="store_true", help="allow udp_multicast onto the network")
 
+    p = sub.add_parser("describe", help="the datasheet of a scenario: motor, inverter, "
+                       "sensors, timing, conventions",
+                       description="The resolved motor, inverter, sensor and timing "
+                       "parameters with units, the frame periods and the conventions a "
+                       "controller written from the DBC needs (the same block is "
+                       "report.json's datasheet).", epilog=EPILOG)
+    p.add_argument("scenario", help="scenario file or packaged name")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key; repeatable")
+    fmt = p.add_mutually_exclusive_group()
+    fmt.add_argument("--json", action="store_true", help="as JSON")
+    fmt.add_argument("--markdown", action="store_true", help="as a Markdown page")
+
     p = sub.add_parser("dbc", help="the wire contract (DBC) with a scenario's cycle times",
                        description="Write the DBC of a scenario's wire contract (classic or "
                        "FD) with its true cycle times: GenMsgCycleTime in whole ms where the "
@@ -183,6 +196,14 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"drive-hil: sweep {ok}/{len(rows)} passed -> "
                   f"{Path(args.out) / 'summary.md'}")
         return 0 if ok == len(rows) else 1
+    if args.command == "describe":
+        from drive_hil.describe import as_markdown, as_text, datasheet
+        from drive_hil.scenario import load_scenario
+
+        sheet = datasheet(load_scenario(args.scenario, args.sets))
+        sys.stdout.write(dumps(sheet) + "\n" if args.json
+                         else as_markdown(sheet) if args.markdown else as_text(sheet))
+        return 0
     if args.command == "dbc":
         from drive_hil.dbcout import write_dbc
         from drive_hil.scenario import load_scenario

@@ -124,6 +124,17 @@ def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | Non
     return out
 
 
+def saturation_problems(emu: dict[str, Any]) -> list[str]:
+    """Sensor values the wire's range clipped: the controller saw a false value."""
+    out = []
+    for signal, s in (emu.get("sensor_saturation") or {}).items():
+        what = "RotorSpeed" if signal == "RotorSpeed" else "a phase current (Current_a/b/c)"
+        out.append(f"{what} left the DBC range in {s['samples']} samples (first at "
+                   f"{s['first_at_s']:.4f} s): the wire carried the range's limit instead "
+                   "(drive-hil describe shows the ranges)")
+    return out
+
+
 def _criterion(name: str, value: float | None, limit: float) -> dict[str, Any]:
     ok = value is not None and math.isfinite(value) and value <= limit
     return {"name": name, "value": value, "limit": limit if math.isfinite(limit) else None,
@@ -181,13 +192,16 @@ def build_report(
         criteria.append(_criterion("torque_ripple", torque_ripple(sc, trace), cr.torque_ripple))
     if math.isfinite(cr.miss_rate):
         criteria.append(_criterion("miss_rate", misses / cycles, cr.miss_rate))
-    problems = [*problems, *second_senders(sc, emu, ctrl)]
+    problems = [*problems, *second_senders(sc, emu, ctrl), *saturation_problems(emu)]
     safe_ok = cr.safe_state_allowed or not emu["safe_state"]["entered"]
     passed = all(c["passed"] for c in criteria) and not problems and safe_ok
+    from drive_hil.describe import datasheet
+
     return {
         "scenario": sc.name,
         "scenario_file": sc.source,
         "provenance": provenance(sc),
+        "datasheet": datasheet(sc),
         "description": sc.description,
         "motor": sc.motor.kind,
         "mode": sc.run.mode,

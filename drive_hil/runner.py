@@ -168,8 +168,10 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     finalize(out, sc.run.log_file)
     from drive_hil.report import build_report
 
+    safe = result.safe_state
     problems = [] if result.exit_reason == "finished" else [
-        f"emulator ended: {result.exit_reason}"]
+        f"emulator ended: {result.exit_reason}"
+        + (f" ({safe['reason']})" if safe.get("entered") and safe.get("reason") else "")]
     trace = _load_trace(out)
     emu = json.loads(json.dumps(clean(summary), default=str))
     emu["estimates_series"] = series
@@ -178,7 +180,18 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
                           result.wall_time_s, problems)
     report["log_file"] = str(out / sc.run.log_file)
     write_json(out / REPORT_JSON, clean(report))
+    print(verdict_line(report, out / REPORT_JSON))
     return exit_status_for(result.interrupted_by, bool(report["passed"]))
+
+
+def verdict_line(report: dict[str, Any], path: Path) -> str:
+    """One line for CI logs: the verdict, what failed first and why, where the report is."""
+    if report.get("passed"):
+        return f"drive-hil: PASS {report.get('scenario')} -> {path}"
+    failed = [c["name"] for c in report.get("criteria", []) if not c["passed"]]
+    why = "; ".join([*report.get("problems", [])[:2],
+                     *([f"criteria failed: {', '.join(failed)}"] if failed else [])])
+    return f"drive-hil: FAIL {report.get('scenario')}: {why} -> {path}"
 
 
 def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) -> int:

@@ -60,3 +60,99 @@ def test_dbc_to_an_unwritable_place_is_one_line(tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("x")
     r = _cli("dbc", "--scenario", "pmsm_seed", "-o", str(tmp_path / "afile" / "x.dbc"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_describe_gives_what_a_foreign_controller_needs(tmp_path: Path) -> None:
+    import json
+
+    r = _cli("describe", "pmsm_known", "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    sheet = json.loads(r.stdout)
+    params = {p["name"]: p for p in sheet["motor"]["parameters"]}
+    assert params["r_s"]["value"] == 1.07 and params["r_s"]["unit"] == "ohm"
+    assert params["n_p"]["value"] == 4 and params["psi_m"]["unit"] == "Wb"
+    assert sheet["inverter"]["v_dc_v"] == 300.0
+    assert sheet["inverter"]["command_range_v"] == [-204.8, 204.75]
+    assert sheet["sensors"]["encoder_counts_per_turn"] == 65536
+    assert sheet["timing"]["frame_periods_s"]["VoltageCommand"] == 1e-4
+    conv = sheet["conventions"]
+    assert "amplitude-invariant" in conv["transform"] and "d axis" in conv["angle_zero"]
+    assert "mechanical" in conv["angle"] and "star point" in conv["voltage_reference"]
+    # the wire clips below the default over-speed trip: said, not hidden
+    assert any("RotorSpeed carries at most 3129 rpm" in w for w in sheet["wire_vs_trips"])
+    text = _cli("describe", "srm_load", cwd=tmp_path)
+    assert text.returncode == 0 and "Current_a/b/c carry at most 65.534 A" in text.stdout
+    md = _cli("describe", "pmsm_seed", "--markdown", cwd=tmp_path)
+    assert md.stdout.startswith("# Datasheet: pmsm (pmsm_seed)")
+
+
+def test_the_report_carries_the_datasheet_and_a_clipped_sensor_is_a_problem() -> None:
+    from drive_hil.api import run_in_process
+
+    rep = run_in_process("pmsm_known", overrides=["run.duration_s=0.05",
+                                                  "plant.initial_speed_rpm=3300"])
+    sat = rep["emulator"]["sensor_saturation"]["RotorSpeed"]
+    assert sat["samples"] > 0 and sat["first_at_s"] == 0.0
+    assert any(p.startswith("RotorSpeed left the DBC range in") for p in rep.problems)
+    assert not rep.passed
+    ok = run_in_process("pmsm_known", overrides=["run.duration_s=0.05"])
+    assert ok["emulator"]["sensor_saturation"] == {}
+    assert ok["datasheet"]["motor"]["kind"] == "pmsm"
+
+
+def test_a_wrong_crc_on_every_command_is_named_with_its_evidence() -> None:
+    from drive_hil.api import run_in_process
+
+    rep = run_in_process("pmsm_known", overrides=[
+        "run.duration_s=0.05", "run.startup_timeout_s=0.3", "run.peer_timeout_s=1",
+        'faults=[{kind="wrong_crc", target="command"}]'])
+    (why,) = [p for p in rep.problems if p.startswith("emulator ended")]
+    assert "no controller answered within 0.3 s" in why
+    n = rep["emulator"]["rx_counters"]["wrong_crc"]
+    assert n > 0 and f"received: {n} frames with a wrong CRC (first " in why
+
+
+def test_emulator_report_prints_a_one_line_verdict(tmp_path: Path) -> None:
+    from drive_hil.host import netns
+
+    if not netns.available():
+        import pytest
+
+        pytest.skip("no private network namespace")
+    r = subprocess.run([*netns.unshare_argv(), str(DRIVE_HIL), "emulator", "pmsm_known",
+                        "--bus", "udp_multicast:239.74.163.2", "--report",
+                        "--out", str(tmp_path / "emu"), "--set", "run.startup_timeout_s=0.3"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r.stderr
+    (line,) = r.stdout.strip().splitlines()
+    assert line.startswith("drive-hil: FAIL pmsm_known: emulator ended: no_controller")
+    assert "nothing received from a controller" in line and "report.json" in line
+
+
+def test_missed_commands_on_the_wire_never_count_down() -> None:
+    """Real time recomputes the final tally of lost commands (late ones are not lost); the
+    status frame's saturating counter must not follow it down."""
+    import can
+
+    from drive_hil import motors
+    from drive_hil.api import load
+    from drive_hil.wire.protocol import Protocol
+
+    sc = load("pmsm_known", ["run.duration_s=0.01"])
+    bus = can.Bus(interface="virtual", channel="missed-down")
+    sink = can.Bus(interface="virtual", channel="missed-down")
+    try:
+        node = motors.emulator_node(sc, bus)
+        p = Protocol(0)
+        node.commands_lost = 82
+        node._send_status(0.1)
+        node.commands_lost = 18  # the end of a real-time run recounts
+        node._send_status(0.2)
+        values = []
+        while (m := sink.recv(0.2)) is not None:
+            if m.arbitration_id == p.status.frame_id:
+                values.append(p.status.decode_dict(m.data)["MissedCommands"])
+    finally:
+        bus.shutdown()
+        sink.shutdown()
+    assert values == [82, 82]

@@ -120,6 +120,8 @@ class EmulatorResult:
     realtime_would_miss: int = 0
     #: samples not answered in time because the emulator itself published them late
     emulator_misses: int = 0
+    #: signal -> [samples whose value the wire's range clipped, simulated time of the first]
+    sensor_saturation: dict[str, list[float]] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -150,6 +152,8 @@ class EmulatorResult:
             "faults_injected": {str(k): v for k, v in self.faults_injected.items()},
             "estimates_series": self.estimates_series,
             "link": self.link,
+            "sensor_saturation": {k: {"samples": int(n), "first_at_s": round(t0, 9)}
+                                  for k, (n, t0) in self.sensor_saturation.items()},
         }
         if self.mode == "realtime":
             out["tick_jitter_us"] = {k: v for k, v in percentiles_us(self.tick_lateness_ns).items()
@@ -225,6 +229,9 @@ class EmulatorNode:
         self.state = self.S.INIT
         self.fault = self.F.NONE
         self.commands_lost = 0
+        self.missed_on_wire = 0
+        #: reject reason -> wall time after the start of its first occurrence (evidence)
+        self.first_reject: dict[str, float] = {}
         # every estimate frame received: simulated time, set index, its values (flat doubles:
         # bounded memory for runs of any length)
         self._est_sets = list(plant.estimate_sets)
@@ -237,6 +244,7 @@ class EmulatorNode:
         self.wire = WireFaults(scenario.faults, "sensor", scenario.run.seed,
                                {n: c.frame_id for n, c in p.codecs.items()})
         self.plant_faults = PlantFaults(scenario.faults, scenario.run.seed)
+        self.saturation: dict[str, list[float]] = {}
         tm = scenario.timing
         self.cmd_monitor = CycleMonitor(self.dt, tm.rel_tolerance, tm.abs_min_s, tm.abs_max_s,
                                         tm.timeout_cycles)
@@ -277,6 +285,10 @@ class EmulatorNode:
         cur = p.currents
         currents = (cur.clamp("Current_a", i_a), cur.clamp("Current_b", i_b),
                     cur.clamp("Current_c", i_c))
+        if speed != omega or currents != (i_a, i_b, i_c):  # the wire clips: never silently
+            self._saturated("RotorSpeed" if speed != omega else "Current", t)
+            if speed != omega and currents != (i_a, i_b, i_c):
+                self._saturated("Current", t)
         if p.fd:  # one FD frame: the encoder, the currents, the DC link and the sample time
             self._send(p.SENSOR, seq, counts * res, speed, 0, *currents, self.v_dc_wire,
                        min(t, self.sample_time_max))
@@ -284,9 +296,19 @@ class EmulatorNode:
         self._send(p.ENCODER, seq, counts * res, speed, 0)
         self._send(p.CURRENTS, seq & p.seq_low_mask, *currents)
 
+    def _saturated(self, signal: str, t: float) -> None:
+        entry = self.saturation.get(signal)
+        if entry is None:
+            self.saturation[signal] = [1, t]
+        else:
+            entry[0] += 1
+
     def _send_status(self, sim_time: float) -> None:
+        # the DBC's counters saturate and never count down (the final tally of lost
+        # commands is recomputed at the end of a real-time run, and may be lower)
+        self.missed_on_wire = max(self.missed_on_wire, min(self.commands_lost, self.missed_max))
         self._send(self.proto.STATUS, int(self.state), int(self.fault),
-                   min(sim_time, self.sim_time_max), min(self.commands_lost, self.missed_max),
+                   min(sim_time, self.sim_time_max), self.missed_on_wire,
                    min(self.rx.rejected, self.rx_errors_max))
 
     # ------------------------------------------------------------------ frames in
@@ -328,7 +350,33 @@ class EmulatorNode:
         values, reason = accept(codec.check(data), self.e2e[name])
         if reason is not None:
             setattr(self.rx, reason, getattr(self.rx, reason) + 1)
+            if reason not in self.first_reject:
+                self.first_reject[reason] = (self.clock.now_ns() - self.wall0) * 1e-9
         return values
+
+    def evidence(self) -> str:
+        """What the emulator received instead of valid commands, for a failure's reason:
+        "97 commands with a wrong CRC (first 0.0021 s after the start)"."""
+        what = {"wrong_crc": "with a wrong CRC", "wrong_length": "of a wrong length",
+                "out_of_range": "with a value outside the DBC range",
+                "e2e_sequence": "with a repeated or out-of-sequence E2E counter"}
+        parts = []
+        for reason, text in what.items():
+            n = getattr(self.rx, reason)
+            if n:
+                first = self.first_reject.get(reason)
+                at = f" (first {first:.4f} s after the start)" if first is not None else ""
+                parts.append(f"{n} frames {text}{at}")
+        for name, text in (("stale_command", "answering an older sample"),
+                           ("future_command", "answering a sample not yet sent"),
+                           ("other_axis", "for another axis"),
+                           ("unknown_id", "with an ID the DBC does not define")):
+            n = getattr(self.rx, name)
+            if n:
+                parts.append(f"{n} frames {text}")
+        if not parts:
+            return "nothing received from a controller" if not self.rx_total else ""
+        return "received: " + "; ".join(parts)
 
     def _record_estimates(self, data: bytes) -> None:
         values = self._checked(Protocol.ESTIMATES, self.proto.estimates, data)
@@ -447,9 +495,11 @@ class EmulatorNode:
         first, sent_ns = self._handshake(x)
         if first is None:
             self.state, self.fault = self.S.SAFE_STATE, self.F.COMMAND_TIMEOUT
+            why = self.evidence()
             self.events.append({"at_s": 0.0, "event": "safe_state", "fault": "COMMAND_TIMEOUT",
                                 "reason": f"no controller answered within "
-                                          f"{sc.run.startup_timeout_s} s"})
+                                          f"{sc.run.startup_timeout_s} s"
+                                          + (f" ({why})" if why else "")})
             return self._result("no_controller", 0)
         self.latency.add(clock.now_ns() - sent_ns)
         self.state = self.S.RUNNING
@@ -567,8 +617,10 @@ class EmulatorNode:
                 invalid_offers += 1
                 if invalid_offers >= run.watchdog_periods:
                     self.commands_lost += 1
+                    why = self.evidence()
                     self._enter_safe(t, self.F.COMMAND_INVALID, f"no valid command answering "
-                                     f"sample {k} in {invalid_offers} offers")
+                                     f"sample {k} in {invalid_offers} offers"
+                                     + (f" ({why})" if why else ""))
                     return None
             self.counts["reoffers"] += 1
             self._send_sensors(seq, x, t)
@@ -669,8 +721,10 @@ class EmulatorNode:
                 no_new += 1
                 self.commands_lost += 1
                 if no_new >= watchdog:
+                    why = self.evidence()
                     self._enter_safe(t, self.F.COMMAND_TIMEOUT,
-                                     f"no valid command for {watchdog} periods")
+                                     f"no valid command for {watchdog} periods"
+                                     + (f" ({why})" if why else ""))
             self._trip(x, t)
             if self.reset_requested:
                 self.reset_requested = False
@@ -727,6 +781,7 @@ class EmulatorNode:
             faults_injected=injected, estimates_series=self._series(), events=self.events,
             cpu_s=time.process_time() - self.cpu0,
             frames=self.rec.frames if isinstance(self.rec, MemoryRecorder) else [],
+            sensor_saturation=self.saturation,
         )
 
     def _series(self) -> dict[str, np.ndarray]:

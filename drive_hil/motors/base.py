@@ -59,6 +59,10 @@ class MotorKind:
     estimates_plot: Callable[..., Any] | None = None
     #: checks across tables that only this kind needs (ConfigError)
     check: Callable[[Scenario], None] = _no_check
+    #: the datasheet (drive-hil describe): parameter -> (symbol, unit, meaning)
+    units: dict[str, tuple[str, str, str]] = field(default_factory=dict)
+    #: the datasheet's conventions: angle zero, axes, transforms, what the wire's signals mean
+    conventions: dict[str, str] = field(default_factory=dict)
 
     def params_from(self, table: Any, path: str) -> Any:
         try:

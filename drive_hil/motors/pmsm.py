@@ -102,4 +102,23 @@ KIND = register(MotorKind(
     voltage_series=("u_d", "u_q"),
     speed_companion=("i_d", "i_d_a"),
     estimates_plot=estimates_plot,
+    units={
+        "r_s": ("R_s", "ohm", "stator resistance per phase"),
+        "l_d": ("L_d", "H", "d-axis inductance"),
+        "l_q": ("L_q", "H", "q-axis inductance"),
+        "psi_m": ("lambda_m", "Wb", "permanent-magnet flux linkage (Psi_m_hat on the wire)"),
+        "n_p": ("P", "", "pole pairs: theta_e = P theta_m"),
+        "j": ("J", "kg m^2", "rotor inertia (with the coupled load)"),
+        "b": ("B", "N m s/rad", "viscous friction"),
+    },
+    conventions={
+        "angle_zero": "RotorAngle 0 is where the d axis (the magnet's north pole) lies on the "
+                      "axis of phase a; the electrical angle is theta_e = n_p theta_m",
+        "rotation": "positive speed turns the field a -> b -> c (phase b lags a by 120 deg)",
+        "transform": "amplitude-invariant Clarke and Park: i_alpha = (2 i_a - i_b - i_c) / 3, "
+                     "i_beta = (i_b - i_c) / sqrt 3, i_d = i_alpha cos theta_e + i_beta sin "
+                     "theta_e, i_q = -i_alpha sin theta_e + i_beta cos theta_e; torque "
+                     "T_e = 3/2 n_p (psi_m i_q + (L_d - L_q) i_d i_q)",
+        "currents": "Current_a/b/c are the phase currents into the star-connected winding",
+    },
 ))

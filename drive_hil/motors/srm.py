@@ -94,4 +94,23 @@ KIND = register(MotorKind(
     ripple=True,
     estimates_plot=estimates_plot,
     check=check,
+    units={
+        "n_r": ("N_r", "", "rotor poles (6/4: 4)"),
+        "r": ("r", "ohm", "phase resistance"),
+        "psi_s": ("psi_s", "H", "scale of the inductance profile's Fourier coefficients"),
+        "a0": ("a0", "", "mean inductance coefficient: L_j = psi_s (a0 - a1 cos theta_j - "
+                         "a2 cos 2 theta_j - a3 cos 3 theta_j)"),
+        "a1": ("a1", "", "fundamental of the inductance profile"),
+        "a2": ("a2", "", "second harmonic"),
+        "a3": ("a3", "", "third harmonic"),
+        "j": ("J", "kg m^2", "rotor inertia (with the coupled load)"),
+        "b": ("B", "N m s/rad", "viscous friction"),
+        "matched": ("", "", "true: a2 = a3 = 0 (the controller's model matches the plant)"),
+    },
+    conventions={
+        "angle_zero": "RotorAngle 0 is where phase 1 is unaligned (its inductance lowest); "
+                      "phase j's angle is theta_j = n_r theta - (j - 1) 2 pi / 3",
+        "phases": "Voltage_a/b/c and Current_a/b/c are phases 1, 2, 3 of asymmetric half "
+                  "bridges: |u_j| <= v_dc, the current cannot go negative (the diodes)",
+    },
 ))
