@@ -1,6 +1,6 @@
 """The classic-against-FD table of docs/timing.md: the seed's loop frames (command, sensor
-frames, status every 10 ms) for 1 to 8 axes at five bit-rate settings, by drive-hil's WCRT
-analysis (drive_hil.analysis.wcrt). Run: python bench/fd_table.py"""
+frames, status and timing every 10 ms) for 1 to 8 axes at five bit-rate settings, by
+drive-hil's WCRT analysis (drive_hil.analysis.wcrt). Run: python bench/fd_table.py"""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ SETTINGS = [("classic", False, 500e3, None), ("classic", False, 1e6, None),
 
 def periods(fd: bool, cp: float) -> dict[str, float]:
     sensors = ("SensorSample",) if fd else ("EncoderSample", "PhaseCurrents")
-    return {"VoltageCommand": cp, **dict.fromkeys(sensors, cp), "EmulatorStatus": 0.01}
+    return {"VoltageCommand": cp, **dict.fromkeys(sensors, cp), "EmulatorStatus": 0.01,
+            "EmulatorTiming": 0.01}
 
 
 def run(fd: bool, br: float, dbr: float | None, axes: int, cp: float) -> dict[str, Any]:

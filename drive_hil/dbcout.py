@@ -25,6 +25,7 @@ def frame_periods(sc: Scenario) -> dict[str, float]:
                else ("EncoderSample", "PhaseCurrents"))
     return {"VoltageCommand": cp, **dict.fromkeys(sensors, cp),
             "EmulatorStatus": sc.run.status_period_s,
+            "EmulatorTiming": sc.run.status_period_s,
             "ControllerEstimates": sc.controller.estimate.publish_period_s}
 
 

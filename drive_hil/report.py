@@ -124,6 +124,28 @@ def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | Non
     return out
 
 
+def period_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None
+                    ) -> list[str]:
+    """A controller at another period than the run's: drive-hil's own checks the period the
+    emulator announces (EmulatorTiming); in real time the emulator checks the commands'
+    intervals against the control period."""
+    out = []
+    cp = sc.run.control_period_s
+    announced = (ctrl or {}).get("emulator_period_s")
+    if announced is not None and abs(announced - cp) > 0.5e-6:
+        out.append(f"the emulator announced a control period of {announced * 1e3:.4g} ms, "
+                   f"the controller runs at {cp * 1e3:.4g} ms")
+    cmd = (emu.get("timing") or {}).get("VoltageCommand")
+    if sc.run.mode == "realtime" and cmd and cmd.get("frames", 0) > 10:
+        off = cmd.get("early", 0) + cmd.get("late", 0)
+        if off > 0.5 * cmd["frames"]:
+            out.append(f"{off} of {cmd['frames']} command intervals were outside the control "
+                       f"period's tolerance ({cmd.get('early', 0)} early, "
+                       f"{cmd.get('late', 0)} late): is the controller running at "
+                       f"{cp * 1e3:.4g} ms?")
+    return out
+
+
 def saturation_problems(emu: dict[str, Any]) -> list[str]:
     """Sensor values the wire's range clipped: the controller saw a false value."""
     out = []
@@ -192,7 +214,8 @@ def build_report(
         criteria.append(_criterion("torque_ripple", torque_ripple(sc, trace), cr.torque_ripple))
     if math.isfinite(cr.miss_rate):
         criteria.append(_criterion("miss_rate", misses / cycles, cr.miss_rate))
-    problems = [*problems, *second_senders(sc, emu, ctrl), *saturation_problems(emu)]
+    problems = [*problems, *second_senders(sc, emu, ctrl), *saturation_problems(emu),
+                *period_problems(sc, emu, ctrl)]
     safe_ok = cr.safe_state_allowed or not emu["safe_state"]["entered"]
     passed = all(c["passed"] for c in criteria) and not problems and safe_ok
     from drive_hil.describe import datasheet

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import cantools
+import pytest
 
 DRIVE_HIL = Path(sys.executable).parent / "drive-hil"
 ROOT = Path(__file__).resolve().parent.parent
@@ -156,3 +157,49 @@ def test_missed_commands_on_the_wire_never_count_down() -> None:
         bus.shutdown()
         sink.shutdown()
     assert values == [82, 82]
+
+
+def test_the_period_is_on_the_bus_from_power_up() -> None:
+    """EmulatorTiming carries the control period, with every status frame, INIT included:
+    a controller that never answers still sees it during the handshake."""
+    import can
+
+    from drive_hil import motors
+    from drive_hil.api import load
+    from drive_hil.wire.protocol import Protocol
+
+    sc = load("pmsm_known", ["run.duration_s=0.01", "run.startup_timeout_s=0.1",
+                             "run.control_period_s=2e-4"])
+    bus = can.Bus(interface="virtual", channel="period-on-bus")
+    sink = can.Bus(interface="virtual", channel="period-on-bus")
+    try:
+        res = motors.emulator_node(sc, bus).run()  # nobody answers: INIT until the timeout
+        p = Protocol(0)
+        timing, states = [], []
+        while (m := sink.recv(0.1)) is not None:
+            if m.arbitration_id == p.timing.frame_id:
+                timing.append(p.timing.decode_dict(m.data))
+            elif m.arbitration_id == p.status.frame_id:
+                states.append(p.status.decode_dict(m.data)["DriveState"])
+    finally:
+        bus.shutdown()
+        sink.shutdown()
+    assert res.exit_reason == "no_controller"
+    assert len(timing) >= 3 and states.count(p.drive_state.INIT) >= 3  # periodic in INIT
+    assert all(t["ControlPeriod"] == pytest.approx(2e-4) for t in timing)
+    assert timing[0]["RunMode"] == p.run_mode.LOCKSTEP
+
+
+def test_a_controller_at_another_period_is_named() -> None:
+    from drive_hil.config import Scenario
+    from drive_hil.report import period_problems
+    from drive_hil.scenario import load_scenario
+
+    sc: Scenario = load_scenario("pmsm_realtime")
+    ctrl = {"emulator_period_s": 1e-3}
+    emu = {"timing": {"VoltageCommand": {"frames": 100, "early": 0, "late": 90}}}
+    problems = period_problems(sc, emu, ctrl)
+    assert problems[0] == ("the emulator announced a control period of 1 ms, the controller "
+                           "runs at 0.5 ms")
+    assert problems[1].startswith("90 of 100 command intervals were outside")
+    assert period_problems(sc, {"timing": {}}, {"emulator_period_s": 5e-4}) == []

@@ -30,7 +30,7 @@ def test_the_fd_contract_is_fd_frames_with_e2e_over_the_whole_payload() -> None:
     db = cantools.database.load_file(default_dbc_path("fd"), strict=True)
     frames = {m.name: m for m in db.messages}
     assert set(frames) == {"SensorSample", "VoltageCommand", "EmulatorStatus",
-                           "ControllerEstimates", "DriveRequest"}
+                           "EmulatorTiming", "ControllerEstimates", "DriveRequest"}
     assert all(m.is_fd for m in db.messages)
     assert frames["SensorSample"].length == 20 and frames["VoltageCommand"].length == 12
     p = Protocol(3, frame_format="fd")

@@ -27,8 +27,11 @@ def test_dbc_loads_strict_and_has_the_contract_messages() -> None:
         send_type = m.dbc.attributes["GenMsgSendType"].value if "GenMsgSendType" in \
             m.dbc.attributes else 0
         if send_type == 0:  # cyclic
-            assert m.cycle_time, f"{m.name} lacks GenMsgCycleTime"
-            assert cycle_time_s(m) is not None
+            period = cycle_time_s(m)
+            assert period is not None, f"{m.name} lacks a cycle time"
+            us = round(period * 1e6)
+            # whole milliseconds in the standard attribute, else 0 there (never a wrong 1 ms)
+            assert (m.cycle_time or 0) == (us // 1000 if us % 1000 == 0 else 0), m.name
 
 
 def test_commands_outrank_sensor_frames_on_every_axis() -> None:

@@ -102,7 +102,8 @@ def scenario_periods(path: str) -> tuple[dict[str, float], Any]:
     sensors = (("SensorSample",) if sc.run.frame_format == "fd"
                else ("EncoderSample", "PhaseCurrents"))
     periods = {"VoltageCommand": cp, **dict.fromkeys(sensors, cp),
-               "EmulatorStatus": sc.run.status_period_s}
+               "EmulatorStatus": sc.run.status_period_s,
+               "EmulatorTiming": sc.run.status_period_s}
     if est.load or est.flux or est.resistance:  # no estimator: the frame is never sent
         periods["ControllerEstimates"] = est.publish_period_s
     return periods, sc.run

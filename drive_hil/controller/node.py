@@ -69,10 +69,13 @@ class ControllerResult:
     safe_outputs_on_silence: int = 0
     answers_repeated: int = 0
     link: dict[str, int] = field(default_factory=dict)
+    #: the control period the emulator announced (EmulatorTiming), None if never heard
+    emulator_period_s: float | None = None
 
     def summary(self) -> dict[str, Any]:
         return {
             "exit_reason": self.exit_reason,
+            "emulator_period_s": self.emulator_period_s,
             "samples": self.samples,
             "frames": {"tx": self.commands_sent, "rx": self.rx},
             "incomplete_samples": self.incomplete_samples,
@@ -133,7 +136,12 @@ class ControllerNode:
         self.other_ids = p.all_axes_ids() - set(p.by_id)
         self.checks = {p.encoder.frame_id: (p.encoder.check, p.encoder.name),
                        p.currents.frame_id: (p.currents.check, p.currents.name),
-                       p.status.frame_id: (p.status.check, p.STATUS)}
+                       p.status.frame_id: (p.status.check, p.STATUS),
+                       p.timing.frame_id: (p.timing.check, p.TIMING)}
+        ti = p.timing.index
+        self.i_control_period = ti["ControlPeriod"]
+        #: the emulator's control period as EmulatorTiming announced it (None: not heard)
+        self.emulator_period: float | None = None
         self._counters = dict.fromkeys(p.codecs, 0)
         self._counters[p.ESTIMATES] = 0
         self.wire = WireFaults(sc.faults, "command", sc.run.seed,
@@ -221,11 +229,12 @@ class ControllerNode:
         tm = sc.timing
         p = self.proto
         self.e2e = {name: E2EReceiver(max_delta_counter=3)
-                    for name in (*p.sensor_names, p.STATUS)}
+                    for name in (*p.sensor_names, p.STATUS, p.TIMING)}
         self.monitors = {name: CycleMonitor(cyc, tm.rel_tolerance, tm.abs_min_s, tm.abs_max_s,
                                             tm.timeout_cycles)
                          for name, cyc in (*((n, dt) for n in p.sensor_names),
-                                           (p.STATUS, sc.run.status_period_s))}
+                                           (p.STATUS, sc.run.status_period_s),
+                                           (p.TIMING, sc.run.status_period_s))}
         self.rejected = {"unknown_id": 0, "other_axis": 0, "wrong_length": 0, "wrong_crc": 0,
                          "out_of_range": 0, "e2e_sequence": 0, "error_or_remote": 0,
                          "foreign_sender": 0}
@@ -320,6 +329,9 @@ class ControllerNode:
         if name == Protocol.STATUS:
             if values is not None:
                 self._on_status(values, now)
+        elif name == Protocol.TIMING:
+            if values is not None:
+                self.emulator_period = float(values[self.i_control_period])
         elif name == Protocol.SENSOR:  # FD: the whole sample in one frame
             if values is not None:  # else rejected (corrupt, repeated, out of sequence)
                 self._control(values, values)
@@ -422,4 +434,5 @@ class ControllerNode:
             estimator_resets=self.stage.estimator_resets(),
             answers_repeated=self.answers_repeated,
             link=dict(self.link.stats()) if callable(getattr(self.link, "stats", None)) else {},
+            emulator_period_s=self.emulator_period,
         )

@@ -200,7 +200,12 @@ class EmulatorNode:
         self.v_dc = scenario.plant.v_dc
         self.i_max = scenario.plant.max_current_a
         self.w_max = scenario.plant.max_speed_rpm * RPM
-        self.own_ids = {p.encoder.frame_id, p.currents.frame_id, p.status.frame_id}
+        self.own_ids = {p.encoder.frame_id, p.currents.frame_id, p.status.frame_id,
+                        p.timing.frame_id}
+        # EmulatorTiming: the run's timing on the bus, from power-up
+        self.timing_values = (int(p.run_mode[scenario.run.mode.upper()]),
+                              int(p.frame_format_code[scenario.run.frame_format.upper()]),
+                              scenario.run.control_period_s, scenario.run.status_period_s)
         self.other_ids = p.all_axes_ids() - set(p.by_id)
         self.cmd_id = p.command.frame_id
         self.est_id = p.estimates.frame_id
@@ -310,6 +315,7 @@ class EmulatorNode:
         self._send(self.proto.STATUS, int(self.state), int(self.fault),
                    min(sim_time, self.sim_time_max), self.missed_on_wire,
                    min(self.rx.rejected, self.rx_errors_max))
+        self._send(self.proto.TIMING, *self.timing_values)
 
     # ------------------------------------------------------------------ frames in
     def _classify(self, frame: Frame) -> tuple[float, ...] | None:
@@ -450,10 +456,10 @@ class EmulatorNode:
     def _handshake(self, x: tuple[float, ...]) -> tuple[tuple[float, ...] | None, int]:
         """Offer sample 0 every 20 ms until the controller answers it (either may start first)."""
         clock = self.clock
-        self._send_status(0.0)
         deadline = clock.now_ns() + round(self.sc.run.startup_timeout_s * 1e9)
         sent = clock.now_ns()
         while clock.now_ns() < deadline:
+            self._send_status(0.0)  # INIT, periodically: a controller can watch the handshake
             self._send_sensors(0, x, 0.0)
             sent = clock.now_ns()
             first = self._receive_command(0, min(deadline, sent + 20_000_000))

@@ -302,6 +302,7 @@ class Protocol:
     CURRENTS = "PhaseCurrents"
     SENSOR = "SensorSample"
     STATUS = "EmulatorStatus"
+    TIMING = "EmulatorTiming"
     ESTIMATES = "ControllerEstimates"
     REQUEST = "DriveRequest"
 
@@ -313,6 +314,8 @@ class Protocol:
         ("DriveRequest", "Request"): ("NONE", "RESET_FAULT"),
         ("VoltageCommand", "OutputEnable"): ("OFF", "ON"),
         ("ControllerEstimates", "EstimateSet"): (),
+        ("EmulatorTiming", "RunMode"): ("LOCKSTEP", "REALTIME"),
+        ("EmulatorTiming", "FrameFormat"): ("CLASSIC", "FD"),
     }
 
     def __init__(self, axis: int = 0, dbc: str | Path | None = None,
@@ -332,7 +335,8 @@ class Protocol:
             else:
                 self.codecs[m.name] = Codec(m, m.frame_id | axis)
         sensors = (self.SENSOR,) if self.fd else (self.ENCODER, self.CURRENTS)
-        for name in (self.COMMAND, *sensors, self.STATUS, self.ESTIMATES, self.REQUEST):
+        for name in (self.COMMAND, *sensors, self.STATUS, self.TIMING, self.ESTIMATES,
+                     self.REQUEST):
             if name not in self.codecs and name not in self.mux_codecs:
                 raise ConfigError(f"DBC lacks the message {name}"
                                   + (" (run.frame_format fd needs the FD DBC)" if self.fd
@@ -346,6 +350,7 @@ class Protocol:
         self.encoder = self.codecs[sensors[0]]
         self.currents = self.codecs[sensors[-1]]
         self.status = self.codecs[self.STATUS]
+        self.timing = self.codecs[self.TIMING]
         self.estimates = self.mux_codecs[self.ESTIMATES]
         self.request = self.codecs[self.REQUEST]
         # enums from the DBC's value tables
@@ -356,6 +361,8 @@ class Protocol:
         self.request_code: Any = enums["DriveRequest", "Request"]
         self.output_enable: Any = enums["VoltageCommand", "OutputEnable"]
         self.estimate_set: Any = enums["ControllerEstimates", "EstimateSet"]
+        self.run_mode: Any = enums["EmulatorTiming", "RunMode"]
+        self.frame_format_code: Any = enums["EmulatorTiming", "FrameFormat"]
         # sequence moduli and the encoder's resolution, from the signals' lengths and scales
         self.seq_modulo = 1 << self._signal(self.encoder.name, "SampleSeq").length
         if 1 << self._signal(self.COMMAND, "AnswersSeq").length != self.seq_modulo:
@@ -384,7 +391,7 @@ class Protocol:
     def controller_rx_ids(self) -> tuple[int, ...]:
         """What a controller of this axis receives (``run.receive_filters``)."""
         return tuple(dict.fromkeys((self.encoder.frame_id, self.currents.frame_id,
-                                    self.status.frame_id)))
+                                    self.status.frame_id, self.timing.frame_id)))
 
     def all_axes_ids(self) -> set[int]:
         return {m.frame_id | a for m in self.db.messages for a in range(MAX_AXES)}
