@@ -7,6 +7,7 @@ they fail, 2 for a usage or configuration error (one clear line, no traceback).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import NoReturn
@@ -67,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print only the verdict line")
     p.add_argument("--json", action="store_true",
                    help="print report.json on stdout instead of the summary (for CI)")
+    p.add_argument("--netns", default=None, metavar="NAME",
+                   help="udp_multicast: run in the named network namespace NAME (made and "
+                        "removed by the run unless it exists), so that a live view can join "
+                        "it: ip netns exec NAME python -m can.viewer -i udp_multicast "
+                        "-c 239.74.163.2 (needs root)")
 
     p = sub.add_parser("emulator", help="run the plant emulator node alone",
                        description="Run the emulator node alone, e.g. against a foreign "
@@ -253,6 +259,12 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     if args.command == "controller":
         return runner.run_controller_process(sc, spec, out, args.lan)
     # run
+    if args.netns is not None and not spec.is_multicast:
+        raise HilError(f"--netns is for udp_multicast; {spec} is not (socketcan needs no "
+                       "namespace: candump it directly)")
+    if args.netns is not None and not os.environ.get("DRIVE_HIL_IN_NETNS"):
+        return runner.reexec_in_namespace(_replace_bus(list(argv), str(spec)),
+                                          named=args.netns)
     if runner.needs_namespace(spec, args.lan):
         # same command, resolved bus, inside a private namespace
         rest = [a for a in argv]

@@ -236,14 +236,31 @@ def needs_namespace(spec: BusSpec, lan: bool) -> bool:
     return False
 
 
-def reexec_in_namespace(argv: list[str]) -> int:
+def reexec_in_namespace(argv: list[str], named: str | None = None) -> int:
     """Run this same command again inside a private network namespace; return its status.
-    SIGINT and SIGTERM are passed on to it, and its status is ours (128 + N for signal N)."""
+    SIGINT and SIGTERM are passed on to it, and its status is ours (128 + N for signal N).
+    ``named``: a named namespace (``ip netns``) that others can join while the run goes
+    (``ip netns exec NAME python -m can.viewer -i udp_multicast -c GROUP``), made here and
+    removed at the end unless it existed before."""
     if os.environ.get(netns.ENV_MARK):
         raise LeakRefused("inside the private namespace, udp_multicast is still not confined")
-    netns.probe()
     env = {**os.environ, netns.ENV_MARK: "1"}
-    cmd = [*netns.unshare_argv(), sys.executable, "-P", "-m", "drive_hil.cli", *argv]
+    if named is None:
+        netns.probe()
+        prefix = netns.unshare_argv()
+        created = False
+    else:
+        created = netns.create_named(named)
+        prefix = netns.named_argv(named)
+    try:
+        return _run_forwarding([*prefix, sys.executable, "-P", "-m", "drive_hil.cli", *argv],
+                               env)
+    finally:
+        if created and named is not None:
+            netns.delete_named(named)
+
+
+def _run_forwarding(cmd: list[str], env: dict[str, str]) -> int:
     proc = subprocess.Popen(cmd, env=env)
 
     def forward(signum: int, frame: Any) -> None:

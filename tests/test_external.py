@@ -203,3 +203,48 @@ def test_a_controller_at_another_period_is_named() -> None:
                            "runs at 0.5 ms")
     assert problems[1].startswith("90 of 100 command intervals were outside")
     assert period_problems(sc, {"timing": {}}, {"emulator_period_s": 5e-4}) == []
+
+
+def test_a_live_view_joins_a_running_lockstep_run_by_its_namespace(tmp_path: Path) -> None:
+    import os
+    import shutil
+    import time
+
+    import can
+    import pytest
+
+    if os.geteuid() != 0 or not shutil.which("ip"):
+        pytest.skip("named network namespaces need root and ip")
+    name = f"dhtest{os.getpid()}"
+    run = subprocess.Popen([str(DRIVE_HIL), "run", "pmsm_seed", "--netns", name, "--out",
+                            str(tmp_path / "run"), "--no-plots", "--quiet",
+                            "--set", "run.duration_s=3"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not Path(f"/run/netns/{name}").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        log = tmp_path / "live.asc"
+        # a viewer anybody could start: python-can's logger, inside the run's namespace
+        viewer = subprocess.Popen(["ip", "netns", "exec", name, sys.executable, "-m",
+                                   "can.logger", "-i", "udp_multicast", "-c",
+                                   "239.74.163.2", "-f", str(log)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(3.0)
+        viewer.send_signal(2)
+        viewer.wait(timeout=30)
+        out, err = run.communicate(timeout=120)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    assert run.returncode == 0, out + err
+    with can.LogReader(str(log)) as frames:
+        ids = [m.arbitration_id for m in frames]
+    assert len(ids) > 100 and {0x100, 0x200, 0x210} <= set(ids)
+    assert not Path(f"/run/netns/{name}").exists()  # the run removed what it made
+
+
+def test_netns_is_refused_off_udp_multicast() -> None:
+    r = _cli("run", "pmsm_seed", "--netns", "x", "--bus", "socketcan:vcan0")
+    assert r.returncode == 2 and "--netns is for udp_multicast" in r.stderr

@@ -9,6 +9,7 @@ to root inside it).
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 
@@ -53,3 +54,45 @@ def available() -> bool:
     except LeakRefused:
         return False
     return True
+
+
+# ------------------------------------------------------------- named namespaces (live view)
+NAMED_SETUP = 'ip link set lo up && ip route replace 224.0.0.0/4 dev lo && exec "$@"'
+_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess[str]:
+    ip = shutil.which("ip")
+    if not ip:
+        raise LeakRefused("a named network namespace needs ip (Debian: apt-get install "
+                          "iproute2)")
+    return subprocess.run([ip, *args], capture_output=True, text=True, timeout=20)
+
+
+def named_exists(name: str) -> bool:
+    return os.path.exists(f"/run/netns/{name}")
+
+
+def create_named(name: str) -> bool:
+    """Make the named namespace ``name`` (``ip netns add``) unless it exists; True when this
+    call made it (and should remove it). Others join it with ``ip netns exec NAME CMD``."""
+    if not _NAME.match(name):
+        raise LeakRefused(f"--netns {name!r}: a name of letters, digits, '.', '_' or '-'")
+    if named_exists(name):
+        return False
+    r = _ip("netns", "add", name)
+    if r.returncode != 0:
+        why = (r.stderr or r.stdout).strip() or f"exit {r.returncode}"
+        raise LeakRefused(f"--netns {name}: cannot make it: {why} (it needs root)")
+    return True
+
+
+def delete_named(name: str) -> None:
+    _ip("netns", "delete", name)
+
+
+def named_argv(name: str) -> list[str]:
+    """The argv prefix that runs a command inside the named namespace, loopback up and the
+    multicast route on it (only loopback: no frame leaves the machine)."""
+    ip = shutil.which("ip") or "ip"
+    return [ip, "netns", "exec", name, "sh", "-c", NAMED_SETUP, "drive-hil-netns"]
