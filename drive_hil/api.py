@@ -21,6 +21,7 @@ processes on udp_multicast (in a private network namespace) or socketcan, with t
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import os
@@ -38,6 +39,7 @@ import numpy as np
 from drive_hil import motors
 from drive_hil.config import Scenario
 from drive_hil.errors import HilError
+from drive_hil.faults import with_fault_roles
 from drive_hil.jsonout import dumps
 from drive_hil.scenario import load_scenario, resolve_scenario
 
@@ -140,6 +142,8 @@ def run_in_process(scenario: str | Path | Scenario, *, overrides: Sequence[str] 
     scenario says). Buses passed in are the caller's to shut down; buses made here are shut
     down here. With ``out``, report.json and trace.npz are written there."""
     sc = load(scenario, overrides)
+    alone = emulator_bus is not None and controller_bus is None
+    sc = dataclasses.replace(sc, faults=with_fault_roles(sc.faults, emulator_alone=alone))
     own: list[can.BusABC] = []
     if emulator_bus is None:
         channel = f"drive-hil-api-{os.getpid()}-{next(_channels)}"

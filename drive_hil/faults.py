@@ -30,6 +30,7 @@ All state is per run: a :class:`WireFaults` or :class:`PlantFaults` belongs to o
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 import random
@@ -87,6 +88,11 @@ class FaultConfig:
     phase: str = field(default="a", metadata=_choice("a", "b", "c", "all"))
     #: parameter_drift: which parameter drifts (relative rate ``value`` per second)
     parameter: str = field(default="r_s", metadata=_choice("r_s", "psi_m"))
+    #: command-side wire faults: who applies them. "sender": drive-hil's controller as it
+    #: sends; "emulator": the emulator as it receives (any controller, a foreign one too);
+    #: "auto": the emulator when it runs alone (drive-hil emulator), else the sender.
+    #: Sensor-side faults are always applied by the emulator as it sends.
+    applied_by: str = field(default="auto", metadata=_choice("auto", "sender", "emulator"))
 
     def active(self, t: float) -> bool:
         return self.start_s <= t < self.end_s
@@ -116,6 +122,12 @@ def validate_faults(faults: tuple[FaultConfig, ...]) -> None:
                                   "'sensor' or 'command'")
             if f.kind == "delay" and f.delay_s <= 0:
                 raise ConfigError(f"{where}: delay needs delay_s > 0")
+            if f.applied_by == "emulator" and direction_of(f) != "command":
+                raise ConfigError(f"{where}: applied_by = \"emulator\" is for command-side "
+                                  "faults (the emulator applies sensor-side ones as it sends)")
+            if f.applied_by == "emulator" and f.kind in ("reorder", "silence"):
+                raise ConfigError(f"{where}: the emulator applies drop, burst_loss, delay, "
+                                  "corrupt, wrong_counter, wrong_crc and duplicate on receive")
         else:
             want = PLANT_FAULTS[f.kind]
             if f.target not in (want, "sensor", "plant"):
@@ -134,9 +146,13 @@ class WireFaults:
     ``frame_ids`` (message name -> CAN ID) re-protects a frame whose counter is shifted."""
 
     def __init__(self, faults: tuple[FaultConfig, ...], direction: str, seed: int,
-                 frame_ids: dict[str, int]) -> None:
+                 frame_ids: dict[str, int], on_receive: bool = False) -> None:
         self.faults = [(i, f) for i, f in enumerate(faults)
-                       if f.kind in WIRE_FAULTS and direction_of(f) == direction]
+                       if f.kind in WIRE_FAULTS and direction_of(f) == direction
+                       and (direction == "sensor"
+                            or (f.applied_by == "emulator") == on_receive)]
+        #: (fault index, simulated time) of every injection, in order
+        self.log: list[tuple[int, float]] = []
         self.frame_ids = dict(frame_ids)
         self.injected = dict.fromkeys(range(len(faults)), 0)
         self.rng = random.Random(seed * 7919 + (1 if direction == "sensor" else 2))
@@ -169,7 +185,7 @@ class WireFaults:
             if k == "silence":
                 if i not in self._silent_windows:
                     self._silent_windows.add(i)
-                    self.injected[i] += 1
+                    self._hit(i, now_s)
                 continue
             if k == "burst_loss":
                 # bursts start at start_s + n * interval_s; each drops the next `count` frames
@@ -178,7 +194,7 @@ class WireFaults:
                     left = f.count
                     next_t += f.interval_s
                 if left > 0:
-                    self.injected[i] += 1
+                    self._hit(i, now_s)
                     left -= 1
                     self._burst[i] = (next_t, left)
                     continue
@@ -192,16 +208,14 @@ class WireFaults:
             if not hit:
                 res.append((name, data))
                 continue
+            self._hit(i, now_s)
             if k == "drop":
-                self.injected[i] += 1
+                pass
             elif k == "duplicate":
-                self.injected[i] += 1
                 res += [(name, data), (name, data)]
             elif k == "reorder":
                 self._held[(i, name)] = data
-                self.injected[i] += 1
             elif k in ("corrupt", "wrong_crc"):
-                self.injected[i] += 1
                 b = bytearray(data)
                 if k == "corrupt":
                     b[f.byte] ^= f.mask
@@ -209,13 +223,19 @@ class WireFaults:
                     b[0] ^= 0x5A
                 res.append((name, bytes(b)))
             elif k == "wrong_counter":
-                self.injected[i] += 1
                 res.append((name, self._counter_shifted(data, name, 7)))
             elif k == "delay":
-                self.injected[i] += 1
                 self._seq += 1
                 heapq.heappush(self._delayed, (wall_s + f.delay_s, self._seq, name, data))
         return res
+
+    def _hit(self, i: int, now_s: float) -> None:
+        self.injected[i] += 1
+        self.log.append((i, now_s))
+
+    def next_due(self) -> float | None:
+        """Wall time of the next delayed frame, or None."""
+        return self._delayed[0][0] if self._delayed else None
 
     def _counter_shifted(self, data: bytes, name: str, shift: int) -> bytes:
         """The same payload with the E2E counter moved ahead and a valid CRC."""
@@ -317,6 +337,16 @@ def detected(f: FaultConfig, e2e: dict[str, dict[str, int]], extra: dict[str, An
     return 0
 
 
+def with_fault_roles(faults: tuple[FaultConfig, ...], emulator_alone: bool
+                     ) -> tuple[FaultConfig, ...]:
+    """``applied_by = "auto"`` resolved: command-side faults go to the emulator when it runs
+    alone (the controller under test would not apply them), else to the sender."""
+    who = "emulator" if emulator_alone else "sender"
+    return tuple(dataclasses.replace(f, applied_by=who)
+                 if f.applied_by == "auto" and f.kind in WIRE_FAULTS
+                 and direction_of(f) == "command" else f for f in faults)
+
+
 def fault_table(faults: tuple[FaultConfig, ...], emu: dict[str, Any],
                 ctrl: dict[str, Any] | None) -> list[dict[str, Any]]:
     """One entry per configured fault: injected by the sender, detected by the receiver."""
@@ -329,6 +359,9 @@ def fault_table(faults: tuple[FaultConfig, ...], emu: dict[str, Any],
         entry: dict[str, Any] = {"kind": f.kind, "target": f.target, "start_s": f.start_s,
                                  "end_s": f.end_s if math.isfinite(f.end_s) else None,
                                  "injected": injected, "detected": None}
+        reaction = (emu.get("fault_reactions") or {}).get(key)
+        if reaction is not None:  # what the controller under test did about each injection
+            entry["controller_reaction"] = reaction
         if f.kind in WIRE_FAULTS:
             direction = direction_of(f)
             receiver = c if direction == "sensor" else emu

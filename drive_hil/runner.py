@@ -15,6 +15,7 @@ timeout sends SIGTERM, then SIGKILL after a grace period.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import resource
@@ -31,6 +32,7 @@ import numpy as np
 from drive_hil import motors
 from drive_hil.config import Scenario
 from drive_hil.errors import BusSpecError, ConfigError, Interrupted, LeakRefused
+from drive_hil.faults import with_fault_roles
 from drive_hil.host import netns
 from drive_hil.host import realtime as host_realtime
 from drive_hil.jsonout import clean, json_default
@@ -137,6 +139,8 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
         prepare_out(out, sc)
     else:
         ensure_out(out, sc)
+    # command-side faults set to "auto": the emulator applies them when it runs alone
+    sc = dataclasses.replace(sc, faults=with_fault_roles(sc.faults, emulator_alone=standalone))
     applied = host_realtime.apply(sc, "emulator")
     link = _link(sc, spec, lan, "emulator")
     plant = motors.get(sc.motor.kind).plant(sc)
@@ -196,6 +200,7 @@ def verdict_line(report: dict[str, Any], path: Path) -> str:
 
 def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) -> int:
     ensure_out(out, sc)
+    sc = dataclasses.replace(sc, faults=with_fault_roles(sc.faults, emulator_alone=False))
     applied = host_realtime.apply(sc, "controller")
     link = _link(sc, spec, lan, "controller")
     try:

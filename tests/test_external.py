@@ -248,3 +248,80 @@ def test_a_live_view_joins_a_running_lockstep_run_by_its_namespace(tmp_path: Pat
 def test_netns_is_refused_off_udp_multicast() -> None:
     r = _cli("run", "pmsm_seed", "--netns", "x", "--bus", "socketcan:vcan0")
     assert r.returncode == 2 and "--netns is for udp_multicast" in r.stderr
+
+
+FAULTY = ["run.duration_s=0.3", "criteria.lost_frames=100000",
+          "criteria.speed_final_error_rpm=inf", "criteria.i_d_final_error_a=inf",
+          "criteria.speed_rms_error_rpm=inf"]
+
+
+def _against_a_foreign_controller(fault: str) -> dict:
+    """The emulator alone (API: only an emulator bus) against a controller that applies no
+    fault itself, as a controller under test would not."""
+    import dataclasses
+    import threading
+
+    import can
+
+    from drive_hil import motors
+    from drive_hil.api import load, run_in_process
+
+    sc = load("pmsm_known", [*FAULTY, f"faults=[{fault}]"])
+    channel = f"rx-fault-{abs(hash(fault))}"
+    eb = can.Bus(interface="virtual", channel=channel)
+    cb = can.Bus(interface="virtual", channel=channel)
+    try:
+        foreign = motors.controller_node(dataclasses.replace(sc, faults=()), cb)
+        th = threading.Thread(target=foreign.run, daemon=True)
+        th.start()
+        rep = run_in_process(sc, emulator_bus=eb)
+        th.join(timeout=30)
+    finally:
+        eb.shutdown()
+        cb.shutdown()
+    assert foreign.wire.injected == {}  # the controller applied nothing
+    (entry,) = rep["faults"]
+    return entry
+
+
+@pytest.mark.parametrize("kind", ["drop", "wrong_crc", "corrupt", "duplicate", "wrong_counter"])
+def test_the_emulator_applies_command_faults_on_receive_for_any_controller(kind: str) -> None:
+    entry = _against_a_foreign_controller(
+        f'{{kind="{kind}", target="command", start_s=0.05, probability=0.1}}')
+    assert entry["injected"] > 20, entry
+    if kind != "wrong_counter":  # a shifted counter may land within the tolerated jump
+        assert entry["detected"] == entry["injected"], entry
+    reaction = entry["controller_reaction"]
+    # lockstep: the sample whose command was spoiled is offered again and answered
+    assert reaction.get("sample_answered", 0) > 0.8 * sum(reaction.values()), reaction
+
+
+def test_sensor_faults_report_what_the_controller_did() -> None:
+    from drive_hil.api import run_in_process
+
+    rep = run_in_process("pmsm_known", overrides=[
+        *FAULTY, 'faults=[{kind="wrong_crc", target="sensor", start_s=0.05, '
+                 'probability=0.05}]'])
+    (entry,) = rep["faults"]
+    reaction = entry["controller_reaction"]
+    # drive-hil's controller answers a sample it cannot trust with its outputs off
+    assert reaction["safe_answer"] > 0.8 * sum(reaction.values()), reaction
+    assert entry["detected"] == entry["injected"] > 0
+
+
+def test_who_applies_a_command_fault() -> None:
+    from drive_hil.errors import ConfigError
+    from drive_hil.faults import with_fault_roles
+    from drive_hil.scenario import load_scenario
+
+    sc = load_scenario("pmsm_known", ['faults=[{kind="drop", target="command"}, '
+                                      '{kind="drop", target="sensor"}]'])
+    alone = with_fault_roles(sc.faults, emulator_alone=True)
+    assert [f.applied_by for f in alone] == ["emulator", "auto"]  # sensor: the emulator sends
+    assert with_fault_roles(sc.faults, emulator_alone=False)[0].applied_by == "sender"
+    with pytest.raises(ConfigError, match='applied_by = "emulator" is for command-side'):
+        load_scenario("pmsm_known", ['faults=[{kind="drop", target="sensor", '
+                                     'applied_by="emulator"}]'])
+    with pytest.raises(ConfigError, match="on receive"):
+        load_scenario("pmsm_known", ['faults=[{kind="reorder", target="command", '
+                                     'applied_by="emulator"}]'])

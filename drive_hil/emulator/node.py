@@ -122,6 +122,8 @@ class EmulatorResult:
     emulator_misses: int = 0
     #: signal -> [samples whose value the wire's range clipped, simulated time of the first]
     sensor_saturation: dict[str, list[float]] = field(default_factory=dict)
+    #: fault index -> what the controller did about its injections (reaction -> count)
+    fault_reactions: dict[int, dict[str, int]] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -154,6 +156,7 @@ class EmulatorResult:
             "link": self.link,
             "sensor_saturation": {k: {"samples": int(n), "first_at_s": round(t0, 9)}
                                   for k, (n, t0) in self.sensor_saturation.items()},
+            "fault_reactions": {str(k): v for k, v in self.fault_reactions.items()},
         }
         if self.mode == "realtime":
             out["tick_jitter_us"] = {k: v for k, v in percentiles_us(self.tick_lateness_ns).items()
@@ -246,8 +249,22 @@ class EmulatorNode:
         self.events: list[dict[str, Any]] = []
         self.reset_requested = False
         self.last_cmd_t = 0.0
-        self.wire = WireFaults(scenario.faults, "sensor", scenario.run.seed,
-                               {n: c.frame_id for n, c in p.codecs.items()})
+        ids = {n: c.frame_id for n, c in p.codecs.items()}
+        self.wire = WireFaults(scenario.faults, "sensor", scenario.run.seed, ids)
+        # command-side faults the emulator applies as it receives (applied_by = "emulator")
+        self.rx_wire = WireFaults(scenario.faults, "command", scenario.run.seed, ids,
+                                  on_receive=True)
+        if self.rx_wire.active:
+            from drive_hil.emulator.rxfaults import FaultyReceiveLink
+
+            self.link = FaultyReceiveLink(self.link, self.rx_wire, p.command.frame_id,
+                                          p.COMMAND, lambda: self.sim_time,
+                                          self.clock.wall_s, self._command_fault_injected)
+        #: what the controller under test did about each injection: fault index -> counts;
+        #: watched samples: k -> (fault index, direction) until the answer to k comes
+        self.reactions: dict[int, dict[str, int]] = {}
+        self._watch: dict[int, list[tuple[int, str]]] = {}
+        self._watched_sensor_log = 0
         self.plant_faults = PlantFaults(scenario.faults, scenario.run.seed)
         self.saturation: dict[str, list[float]] = {}
         tm = scenario.timing
@@ -297,9 +314,59 @@ class EmulatorNode:
         if p.fd:  # one FD frame: the encoder, the currents, the DC link and the sample time
             self._send(p.SENSOR, seq, counts * res, speed, 0, *currents, self.v_dc_wire,
                        min(t, self.sample_time_max))
+        else:
+            self._send(p.ENCODER, seq, counts * res, speed, 0)
+            self._send(p.CURRENTS, seq & p.seq_low_mask, *currents)
+        if len(self.wire.log) > self._watched_sensor_log:  # a sensor fault hit this sample
+            k = self._unwrap(seq)
+            for i, _ in self.wire.log[self._watched_sensor_log:]:
+                self._watch_sample(k, i, "sensor")
+            self._watched_sensor_log = len(self.wire.log)
+
+    # ------------------------------------------------------------------ fault reactions
+    def _watch_sample(self, k: int, fault: int, direction: str) -> None:
+        entry = self._watch.setdefault(k, [])
+        if (fault, direction) not in entry:
+            entry.append((fault, direction))
+
+    def _unwrap(self, seq: int) -> int:
+        """The sample number k of a sequence number, near the current cycle."""
+        return self.cycle + self.proto.seq_delta(seq, self.cycle % self.proto.seq_modulo)
+
+    def _command_fault_injected(self, fault: int, data: bytes) -> None:
+        """A command-side fault hit the command ``data`` (as it was sent): watch its sample."""
+        try:
+            seq = int(self.proto.command.unpack(data)[self.i_answers])
+        except Exception:  # not even a decodable command: nothing to watch
             return
-        self._send(p.ENCODER, seq, counts * res, speed, 0)
-        self._send(p.CURRENTS, seq & p.seq_low_mask, *currents)
+        self._watch_sample(self._unwrap(seq), fault, "command")
+
+    def _react(self, fault: int, what: str) -> None:
+        counts = self.reactions.setdefault(fault, {})
+        counts[what] = counts.get(what, 0) + 1
+
+    def _answered(self, values: tuple[float, ...]) -> None:
+        """A valid command: if it answers a sample a fault hit, note what the controller did.
+        Sensor faults: ``safe_answer`` (OutputEnable 0), ``normal_answer``, or ``no_answer``
+        (it answered a later sample, or nothing). Command faults (its command lost or
+        spoiled): ``sample_answered`` (a valid command for that sample came after all: an
+        answer to the sample offered again, a copy), ``later_sample_answered`` (its next
+        valid command was for a later sample), ``_safe`` appended when OutputEnable was 0,
+        or ``no_valid_answer``. ``drive_request``: it asked for a reset after injections."""
+        if not self._watch:
+            return
+        k = self._unwrap(int(values[self.i_answers]))
+        for j in [j for j in self._watch if j <= k]:
+            for fault, direction in self._watch.pop(j):
+                enabled = int(values[self.i_enable]) == 1
+                if direction == "sensor" and j == k:
+                    self._react(fault, "normal_answer" if enabled else "safe_answer")
+                elif direction == "sensor":
+                    self._react(fault, "no_answer")  # a later sample was answered instead
+                else:
+                    self._react(fault, ("sample_answered" if j == k
+                                        else "later_sample_answered")
+                                + ("" if enabled else "_safe"))
 
     def _saturated(self, signal: str, t: float) -> None:
         entry = self.saturation.get(signal)
@@ -348,7 +415,10 @@ class EmulatorNode:
             else:
                 self.rx.unknown_id += 1
             return None
-        return self._checked(Protocol.COMMAND, self.proto.command, data)
+        values = self._checked(Protocol.COMMAND, self.proto.command, data)
+        if values is not None and self._watch:
+            self._answered(values)
+        return values
 
     def _checked(self, name: str, codec: Any, data: bytes) -> Any:
         """The values of a frame that passes its length, CRC, range and E2E sequence checks,
@@ -406,6 +476,9 @@ class EmulatorNode:
         request = self.proto.request.index["Request"]
         if values is not None and int(values[request]) == self.proto.request_code.RESET_FAULT:
             self.reset_requested = True
+            # a reset asked for after faults were injected: the controller noticed
+            for fault in sorted({i for i, _ in self.wire.log} | {i for i, _ in self.rx_wire.log}):
+                self._react(fault, "drive_request")
 
     # ------------------------------------------------------------------ safe state
     def _enter_safe(self, t: float, code: Any, reason: str) -> None:
@@ -757,8 +830,9 @@ class EmulatorNode:
         wall = (self.clock.now_ns() - self.wall0) * 1e-9
         self.rec.flush()
         injected = dict(self.plant_faults.injected)
-        for i, v in self.wire.injected.items():
-            injected[i] = injected.get(i, 0) + v
+        for faults in (self.wire, self.rx_wire):
+            for i, v in faults.injected.items():
+                injected[i] = injected.get(i, 0) + v
         safe_events = [e for e in self.events if e["event"] == "safe_state"]
         safe = {"entered": bool(safe_events),
                 "at_s": safe_events[0]["at_s"] if safe_events else None,
@@ -788,7 +862,16 @@ class EmulatorNode:
             cpu_s=time.process_time() - self.cpu0,
             frames=self.rec.frames if isinstance(self.rec, MemoryRecorder) else [],
             sensor_saturation=self.saturation,
+            fault_reactions=self._final_reactions(),
         )
+
+    def _final_reactions(self) -> dict[int, dict[str, int]]:
+        for entries in self._watch.values():  # no valid answer came for these samples
+            for fault, direction in entries:
+                self._react(fault, "no_answer" if direction == "sensor" else "no_valid_answer")
+        self._watch.clear()
+        injected = {i for i, _ in self.wire.log} | {i for i, _ in self.rx_wire.log}
+        return {i: dict(sorted(self.reactions.get(i, {}).items())) for i in sorted(injected)}
 
     def _series(self) -> dict[str, np.ndarray]:
         """Estimates as columns: t (simulated, at receipt) and each signal. A row is complete
