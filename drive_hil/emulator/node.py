@@ -238,6 +238,7 @@ class EmulatorNode:
         self.fault = self.F.NONE
         self.commands_lost = 0
         self.missed_on_wire = 0
+        self.wall0 = self.clock.now_ns()  # run() sets it again at its start
         #: reject reason -> wall time after the start of its first occurrence (evidence)
         self.first_reject: dict[str, float] = {}
         # every estimate frame received: simulated time, set index, its values (flat doubles:
