@@ -67,6 +67,8 @@ def datasheet(sc: Scenario) -> dict[str, Any]:
         "motor": {"kind": kind.name, "description": kind.description,
                   "parameters": parameters},
         "controller_model": model_d if model_d != params else "the plant's own parameters",
+        "reference": dataclasses.asdict(sc.reference),
+        "load": dataclasses.asdict(sc.load),
         "inverter": {
             "v_dc_v": sc.plant.v_dc,
             "command_range_v": [volt["min"], volt["max"]],
@@ -138,7 +140,7 @@ def as_text(sheet: dict[str, Any]) -> str:
         lines.append(f"  {prm['name']:<8}{sym:<10} {_fmt(prm['value']):>12} {prm['unit']:<10}"
                      f" {prm['meaning']}")
     lines.append(f"controller model: {_fmt(sheet['controller_model'])}")
-    for section in ("inverter", "sensors", "timing", "wire"):
+    for section in ("reference", "load", "inverter", "sensors", "timing", "wire"):
         lines.append(f"{section}:")
         for k, v in sheet[section].items():
             if isinstance(v, dict):
@@ -162,7 +164,7 @@ def as_markdown(sheet: dict[str, Any]) -> str:
     out += [f"| `{p['name']}` | {p['symbol']} | {_fmt(p['value'])} | {p['unit']} | "
             f"{p['meaning']} |" for p in sheet["motor"]["parameters"]]
     out += ["", f"Controller model: {_fmt(sheet['controller_model'])}."]
-    for section in ("inverter", "sensors", "timing", "wire"):
+    for section in ("reference", "load", "inverter", "sensors", "timing", "wire"):
         out += ["", f"## {section.capitalize()}", "", "| key | value |", "|---|---|"]
         for k, v in sheet[section].items():
             if isinstance(v, dict):
