@@ -356,3 +356,11 @@ def test_a_controller_written_from_the_docs_passes_and_meets_the_emulators_fault
     (fault,) = rep["faults"]
     assert fault["injected"] > 0 and fault["detected"] == fault["injected"]
     assert fault["controller_reaction"].get("sample_answered", 0) > 0
+
+
+@pytest.mark.parametrize(("page", "scenario"), [("pmsm", "pmsm_known"), ("srm", "srm_trapezoid")])
+def test_the_datasheet_pages_are_what_describe_says(page: str, scenario: str) -> None:
+    r = _cli("describe", scenario, "--markdown")
+    assert r.returncode == 0
+    assert (ROOT / "docs" / "datasheets" / f"{page}.md").read_text() == r.stdout, (
+        f"regenerate: drive-hil describe {scenario} --markdown > docs/datasheets/{page}.md")
