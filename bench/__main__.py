@@ -420,7 +420,7 @@ def realtime_run(spec: str, hz: int, duration_s: float) -> dict[str, Any]:
     from drive_hil.wire.bus import parse_spec
 
     sets = [f"run.control_period_s={1.0 / hz}", f"run.duration_s={duration_s}",
-            "criteria.safe_state_allowed=true", "plant.max_current_a=1000"]
+            "criteria.safe_state_allowed=true", "plant.max_current_a=65"]
     sc = load_scenario(ROOT / "scenarios" / "pmsm_realtime.toml", sets)
     with tempfile.TemporaryDirectory() as d:
         rep = run_scenario(sc, parse_spec(spec), Path(d), sets, lan=False, plots=False,

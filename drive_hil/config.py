@@ -121,7 +121,8 @@ class PlantConfig:
     initial_speed_rpm: float = 0.0
     #: the drive's own protection: trip to the safe state above these
     max_current_a: float = field(default=30.0, metadata=_pos())
-    max_speed_rpm: float = field(default=6000.0, metadata=_pos())
+    #: the over-speed trip; at most what RotorSpeed carries (327.67 rad/s: 3129 rpm)
+    max_speed_rpm: float = field(default=3000.0, metadata=_pos())
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from drive_hil import motors
 from drive_hil.config import MotorConfig, Scenario
 from drive_hil.errors import ConfigError
 from drive_hil.faults import WIRE_FAULTS, validate_faults
+from drive_hil.units import RPM
 from drive_hil.wire.protocol import Protocol
 
 __all__ = ["Scenario", "apply_overrides", "load_scenario", "scenario_from_dict"]
@@ -229,6 +230,16 @@ def _cross_check(sc: Scenario) -> None:
     r = sc.run
     proto = Protocol(r.axis, frame_format=r.frame_format)
     modulo = proto.seq_modulo
+    # a trip beyond what the wire carries would let the controller see a clipped value
+    # while the plant runs on: refused (the wire's ranges: drive-hil describe)
+    w_wire = proto.encoder.limits["RotorSpeed"][1]
+    if sc.plant.max_speed_rpm * RPM > w_wire + 1e-9:
+        raise ConfigError(f"plant.max_speed_rpm {sc.plant.max_speed_rpm:g} is beyond what "
+                          f"RotorSpeed carries ({w_wire / RPM:.0f} rpm): lower the trip")
+    i_wire = proto.currents.limits["Current_a"][1]
+    if sc.plant.max_current_a > i_wire + 1e-9:
+        raise ConfigError(f"plant.max_current_a {sc.plant.max_current_a:g} is beyond what "
+                          f"Current_a/b/c carry ({i_wire:g} A): lower the trip")
     for f in sc.faults:  # a wire fault's message must exist in this scenario's contract
         if (f.kind in WIRE_FAULTS and f.target not in ("sensor", "command")
                 and f.target not in proto.by_id_name):

@@ -89,7 +89,7 @@ def logger(out: Path) -> dict[str, object]:
     # socket keeps the kernel's default buffer; a lockstep run outpaces it when the host is
     # loaded, and the kernel drops what it cannot hold)
     run = drive_hil(out / "run", "run.control_period_s=1e-3", "criteria.miss_rate=1",
-                    "plant.max_current_a=1000", "criteria.safe_state_allowed=true",
+                    "plant.max_current_a=65", "criteria.safe_state_allowed=true",
                     duration=1.0, scenario="pmsm_realtime")
     run.communicate(timeout=120)
     time.sleep(0.5)

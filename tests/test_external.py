@@ -79,21 +79,36 @@ def test_describe_gives_what_a_foreign_controller_needs(tmp_path: Path) -> None:
     conv = sheet["conventions"]
     assert "amplitude-invariant" in conv["transform"] and "d axis" in conv["angle_zero"]
     assert "mechanical" in conv["angle"] and "star point" in conv["voltage_reference"]
-    # the wire clips below the default over-speed trip: said, not hidden
-    assert any("RotorSpeed carries at most 3129 rpm" in w for w in sheet["wire_vs_trips"])
+    assert sheet["wire_vs_trips"] == []  # every trip lies within what the wire carries
+    assert sheet["reference"]["speed_rpm"] == 600.0 and sheet["reference"]["i_d_a"] == 1.0
     text = _cli("describe", "srm_load", cwd=tmp_path)
-    assert text.returncode == 0 and "Current_a/b/c carry at most 65.534 A" in text.stdout
+    assert text.returncode == 0 and "angle_zero: RotorAngle 0 is where phase 1" in text.stdout
+    # a trip beyond the wire's range is refused: the controller would see clipped values
+    for key, wire in (("plant.max_speed_rpm=6000", "RotorSpeed carries (3129 rpm)"),
+                      ("plant.max_current_a=80", "Current_a/b/c carry (65.534 A)")):
+        bad = _cli("describe", "pmsm_known", "--set", key, cwd=tmp_path)
+        assert bad.returncode == 2 and wire in bad.stderr, bad.stderr
     md = _cli("describe", "pmsm_seed", "--markdown", cwd=tmp_path)
     assert md.stdout.startswith("# Datasheet: pmsm (pmsm_seed)")
 
 
 def test_the_report_carries_the_datasheet_and_a_clipped_sensor_is_a_problem() -> None:
-    from drive_hil.api import run_in_process
+    from drive_hil.api import load, run_in_process
+    from drive_hil.wire.protocol import Protocol
+
+    from .helpers import run_nodes
 
     rep = run_in_process("pmsm_known", overrides=["run.duration_s=0.05",
                                                   "plant.initial_speed_rpm=3300"])
     sat = rep["emulator"]["sensor_saturation"]["RotorSpeed"]
     assert sat["samples"] > 0 and sat["first_at_s"] == 0.0
+    # and on the wire: EncoderStatus SATURATED in the clipped sample
+    _, e, _ = run_nodes(load("pmsm_known", ["run.duration_s=0.01",
+                                            "plant.initial_speed_rpm=3300"]), [], "sat-wire")
+    p = Protocol(0)
+    first = next(d for _, fid, d, rx in e.frames if fid == p.encoder.frame_id and not rx)
+    status = p.encoder.decode_dict(first)["EncoderStatus"]
+    assert status == 3 and p.encoder.decode_dict(first)["RotorSpeed"] == 327.67
     assert any(p.startswith("RotorSpeed left the DBC range in") for p in rep.problems)
     assert not rep.passed
     ok = run_in_process("pmsm_known", overrides=["run.duration_s=0.05"])

@@ -29,7 +29,7 @@ def test_realtime_1khz_for_seconds_loses_no_frame(tmp_path: Path) -> None:
                   "--set", "controller.k_id=150", "--set", "controller.k_id0=5600",
                   "--set", "run.log_file=frames.log",
                   # a timing test: a host hiccup must not end it through the protection
-                  "--set", "plant.max_current_a=1000",
+                  "--set", "plant.max_current_a=65",
                   "--set", "run.watchdog_periods=40", "--set", "controller.reset_after_s=0.02")
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rep["mode"] == "realtime" and rep["cycles"] == 4000, r.stdout + r.stderr
@@ -60,7 +60,7 @@ def _run_silence(tmp_path: Path, fault: str, duration_s: float) -> tuple[Any, di
     40-period watchdog and criteria that let the fault happen; returns (process, report)."""
     r = drive_hil("run", "scenarios/pmsm_realtime.toml", "--out", str(tmp_path), "--no-plots",
                   "--set", f"run.duration_s={duration_s}", "--set", fault,
-                  "--set", "controller.reset_after_s=0.05", "--set", "plant.max_current_a=1000",
+                  "--set", "controller.reset_after_s=0.05", "--set", "plant.max_current_a=65",
                   "--set", "run.watchdog_periods=40",
                   "--set", "criteria.safe_state_allowed=true", "--set", "criteria.miss_rate=1",
                   "--set", "criteria.lost_frames=1000000")
@@ -119,7 +119,7 @@ def _kill_script(role: str, after_s: float, extra: list[str], out: Path) -> str:
 def test_kill_controller_in_realtime_reaches_safe_state_in_watchdog_time(tmp_path: Path) -> None:
     script = _kill_script("controller", 2.5, ["--set", "run.duration_s=4",
                                               "--set", "controller.reset_after_s=0.02",
-                                              "--set", "plant.max_current_a=1000",
+                                              "--set", "plant.max_current_a=65",
                                               "--set", "run.watchdog_periods=40"],
                           tmp_path)
     r = subprocess.run([*netns.unshare_argv(), sys.executable, "-c", script],

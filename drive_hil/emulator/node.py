@@ -59,7 +59,7 @@ from drive_hil.wire.frames import (
     SentFrames,
     as_link,
 )
-from drive_hil.wire.protocol import Protocol
+from drive_hil.wire.protocol import Protocol, value_enum
 
 
 @dataclass
@@ -219,6 +219,8 @@ class EmulatorNode:
         ci = p.command.index
         self.i_answers, self.i_enable = ci["AnswersSeq"], ci["OutputEnable"]
         self.i_volts = (ci["Voltage_a"], ci["Voltage_b"], ci["Voltage_c"])
+        self.status_saturated = int(value_enum(p.encoder.message, "EncoderStatus",
+                                               ("OK", "SATURATED")).SATURATED)
         if p.fd:
             self.v_dc_wire = p.encoder.clamp("DcLinkVoltage", self.v_dc)
             self.sample_time_max = p.encoder.limits["SampleTime"][1]
@@ -308,15 +310,17 @@ class EmulatorNode:
         cur = p.currents
         currents = (cur.clamp("Current_a", i_a), cur.clamp("Current_b", i_b),
                     cur.clamp("Current_c", i_c))
+        status = 0  # EncoderStatus OK
         if speed != omega or currents != (i_a, i_b, i_c):  # the wire clips: never silently
             self._saturated("RotorSpeed" if speed != omega else "Current", t)
             if speed != omega and currents != (i_a, i_b, i_c):
                 self._saturated("Current", t)
+            status = self.status_saturated
         if p.fd:  # one FD frame: the encoder, the currents, the DC link and the sample time
-            self._send(p.SENSOR, seq, counts * res, speed, 0, *currents, self.v_dc_wire,
+            self._send(p.SENSOR, seq, counts * res, speed, status, *currents, self.v_dc_wire,
                        min(t, self.sample_time_max))
         else:
-            self._send(p.ENCODER, seq, counts * res, speed, 0)
+            self._send(p.ENCODER, seq, counts * res, speed, status)
             self._send(p.CURRENTS, seq & p.seq_low_mask, *currents)
         if len(self.wire.log) > self._watched_sensor_log:  # a sensor fault hit this sample
             k = self._unwrap(seq)
