@@ -374,6 +374,9 @@ def fault_table(faults: tuple[FaultConfig, ...], emu: dict[str, Any],
                 "lost_or_late_commands": emu["commands"]["lost"] + emu["commands"]["late"],
             }
             entry["direction"] = direction
-            entry["detected"] = detected(f, receiver.get("e2e", {}), extra)
+            # a foreign controller reports nothing: its detections are unknown (None), and
+            # what it did shows in controller_reaction
+            entry["detected"] = (None if direction == "sensor" and ctrl is None
+                                 else detected(f, receiver.get("e2e", {}), extra))
         out.append(entry)
     return out
