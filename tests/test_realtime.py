@@ -130,9 +130,10 @@ def test_kill_controller_in_realtime_reaches_safe_state_in_watchdog_time(tmp_pat
     # the emulator kept its clock: the whole run was simulated, the rest in the safe state
     assert rep["cycles"] == 8000 and rep["safe_state"]["latched_at_end"]
     # the last safe state is the kill's: it came within the watchdog time (40 periods =
-    # 20 ms) of the last command used
+    # 20 ms) of the last command used; the stale command held on the spinning motor may
+    # reach the over-current trip first (the trip can be no higher than the wire's 65.5 A)
     final = [e for e in rep["events"] if e["event"] == "safe_state"][-1]
-    assert final["fault"] == "COMMAND_TIMEOUT"
+    assert final["fault"] in ("COMMAND_TIMEOUT", "OVERCURRENT")
     t, last = final["at_s"], final["last_command_s"]
     # (when the kill lands in simulated time depends on how fast the processes started)
     assert 0.0 < last < t <= last + (40 + 1) * 5e-4 + 1e-9

@@ -62,3 +62,25 @@ def test_socketcan_suite_in_vm(tmp_path: Path) -> None:
     fd = json.loads((out_fd / "report.json").read_text())
     assert fd["bus"] == "socketcan:vcan0" and fd["provenance"]["dbc"] == "drive_fd.dbc"
     assert fd["passed"] is True and fd["frames"]["lost"] == 0
+
+
+def test_a_vm_that_does_not_boot_is_stopped_with_everything_below_it(tmp_path: Path) -> None:
+    """The boot watchdog of drive-hil vm: a guest that never marks its boot is stopped (its
+    whole process group: vng starts qemu below it), and a finished one gives its status."""
+    import time
+
+    from drive_hil.host.vm import BOOT_HUNG, _run_vm
+
+    booted = tmp_path / "booted"
+    child = tmp_path / "child.pid"
+    t0 = time.monotonic()
+    hung = _run_vm(["sh", "-c", f"sleep 60 & echo $! > {child}; wait"], dict(os.environ),
+                   str(booted), time.monotonic() + 60, boot_timeout_s=1.0)
+    assert hung == BOOT_HUNG and time.monotonic() - t0 < 10
+    pid = int(child.read_text())
+    time.sleep(0.2)
+    assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text(
+    ).split()[2]  # the grandchild went with the group
+    done = _run_vm(["sh", "-c", f"touch {booted}; exit 3"], dict(os.environ), str(booted),
+                   time.monotonic() + 60, boot_timeout_s=5.0)
+    assert done == 3

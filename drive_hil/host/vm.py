@@ -14,12 +14,16 @@ timing figures.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 from drive_hil.errors import HilError
@@ -65,10 +69,13 @@ def _beside_python(name: str) -> str | None:
     return str(p) if p.exists() else None
 
 
-def guest_script(cmd: list[str], cwd: str, env: dict[str, str], txqueuelen: int = 1000) -> str:
+def guest_script(cmd: list[str], cwd: str, env: dict[str, str], txqueuelen: int = 1000,
+                 booted: str | None = None) -> str:
     exports = "".join(f"export {k}={shlex.quote(v)}; " for k, v in env.items())
+    # the first thing the guest does: say it booted (the host's boot watchdog waits for it)
+    mark = f"touch {shlex.quote(booted)}; " if booted else ""
     return (
-        "set -e; modprobe vcan; modprobe can-raw; "
+        f"{mark}set -e; modprobe vcan; modprobe can-raw; "
         f"ip link add vcan0 type vcan; ip link set vcan0 txqueuelen {txqueuelen}; "
         "ip link set vcan0 mtu 72; "  # CAN FD frames (CANFD_MTU)
         "ip link set up vcan0; ip link set lo up; "
@@ -77,7 +84,7 @@ def guest_script(cmd: list[str], cwd: str, env: dict[str, str], txqueuelen: int 
 
 
 def vm_argv(cmd: list[str], *, cwd: str, rwdirs: list[str], kvm: bool = False,
-            memory: str = "2G", cpus: int = 2) -> list[str]:
+            memory: str = "2G", cpus: int = 2, booted: str | None = None) -> list[str]:
     vng, _ = find_tools()
     kernel = find_kernel()
     env = {k: os.environ[k] for k in CARRIED_ENV if k in os.environ}
@@ -89,21 +96,66 @@ def vm_argv(cmd: list[str], *, cwd: str, rwdirs: list[str], kvm: bool = False,
         argv.insert(1, "--disable-kvm")
     for d in dict.fromkeys(rwdirs):
         argv += ["--rwdir", d]
-    argv += ["--exec", guest_script(cmd, cwd, env)]
+    argv += ["--exec", guest_script(cmd, cwd, env, booted=booted)]
     return argv
 
 
 def run_in_vm(cmd: list[str], *, rwdirs: list[str], kvm: bool = False,
-              timeout_s: float = 1800.0) -> int:
+              timeout_s: float = 1800.0, boot_timeout_s: float = 240.0) -> int:
+    """Run ``cmd`` in the VM and return its exit status (124: no end within ``timeout_s``).
+    A VM whose guest has not started its script ``boot_timeout_s`` after launch is stopped
+    and started once more."""
     if not cmd:
         raise HilError("drive-hil vm needs a command after --")
     cwd = os.getcwd()
-    argv = vm_argv(cmd, cwd=cwd, rwdirs=[cwd, *rwdirs], kvm=kvm)
     # vng finds virtme-run on PATH
     env = {**os.environ, "PATH": str(Path(sys.executable).parent) + os.pathsep
            + os.environ.get("PATH", "")}
+    deadline = time.monotonic() + timeout_s
+    for attempt in (1, 2):
+        with tempfile.TemporaryDirectory(prefix="drive-hil-vm-") as shared:
+            booted = os.path.join(shared, "booted")
+            argv = vm_argv(cmd, cwd=cwd, rwdirs=[cwd, *rwdirs, shared], kvm=kvm,
+                           booted=booted)
+            code = _run_vm(argv, env, booted, deadline, boot_timeout_s)
+        if code != BOOT_HUNG:
+            return code
+        print(f"drive-hil vm: the VM did not boot within {boot_timeout_s:.0f} s "
+              f"(attempt {attempt} of 2)" + ("; starting it again" if attempt == 1 else ""),
+              file=sys.stderr)
+    return 124
+
+
+#: the guest never reached its script: a QEMU boot that hung (seen now and then under TCG)
+BOOT_HUNG = -1000
+
+
+def _run_vm(argv: list[str], env: dict[str, str], booted: str, deadline: float,
+            boot_timeout_s: float) -> int:
+    """Run the VM in a process group of its own (vng starts qemu below it: a timeout must
+    stop them all); BOOT_HUNG when the guest does not mark its boot in time."""
+    proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
+    boot_by = time.monotonic() + boot_timeout_s
     try:
-        return subprocess.run(argv, env=env, timeout=timeout_s, stdin=subprocess.DEVNULL).returncode
-    except subprocess.TimeoutExpired:
-        print(f"drive-hil vm: the VM did not finish within {timeout_s:.0f} s", file=sys.stderr)
-        return 124
+        while True:
+            try:
+                return proc.wait(timeout=0.5)
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.monotonic()
+            if not os.path.exists(booted) and now > boot_by:
+                _kill_group(proc)
+                return BOOT_HUNG
+            if now > deadline:
+                _kill_group(proc)
+                print("drive-hil vm: the VM did not finish within its timeout", file=sys.stderr)
+                return 124
+    except BaseException:
+        _kill_group(proc)
+        raise
+
+
+def _kill_group(proc: subprocess.Popen[bytes]) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
