@@ -84,3 +84,16 @@ def test_a_vm_that_does_not_boot_is_stopped_with_everything_below_it(tmp_path: P
     done = _run_vm(["sh", "-c", f"touch {booted}; exit 3"], dict(os.environ), str(booted),
                    time.monotonic() + 60, boot_timeout_s=5.0)
     assert done == 3
+
+
+@pytest.mark.skipif(_vm_missing() is not None, reason=f"no VM: {_vm_missing()}")
+@pytest.mark.timeout(600)
+def test_a_long_command_reaches_the_guest_whole() -> None:
+    """virtme passes its command on the kernel command line, which x86 cuts at 2048 bytes: a
+    long one used to hang the guest. drive-hil vm hands it over in a file."""
+    word = "x" * 3000
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vm", "--timeout", "500", "--",
+                        "sh", "-c", f"printf %s {word} | wc -c"],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1].strip() == "3000"

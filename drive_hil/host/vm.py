@@ -84,7 +84,12 @@ def guest_script(cmd: list[str], cwd: str, env: dict[str, str], txqueuelen: int 
 
 
 def vm_argv(cmd: list[str], *, cwd: str, rwdirs: list[str], kvm: bool = False,
-            memory: str = "2G", cpus: int = 2, booted: str | None = None) -> list[str]:
+            memory: str = "2G", cpus: int = 2, booted: str | None = None,
+            script_dir: str | None = None) -> list[str]:
+    """The vng command line. ``script_dir`` (a folder the guest shares): the guest's script
+    goes into a file there and the kernel command line carries only ``sh FILE`` (virtme
+    passes --exec on the kernel command line, which x86 cuts at 2048 bytes: a long script
+    is cut and the guest's init waits forever)."""
     vng, _ = find_tools()
     kernel = find_kernel()
     env = {k: os.environ[k] for k in CARRIED_ENV if k in os.environ}
@@ -96,7 +101,12 @@ def vm_argv(cmd: list[str], *, cwd: str, rwdirs: list[str], kvm: bool = False,
         argv.insert(1, "--disable-kvm")
     for d in dict.fromkeys(rwdirs):
         argv += ["--rwdir", d]
-    argv += ["--exec", guest_script(cmd, cwd, env, booted=booted)]
+    script = guest_script(cmd, cwd, env, booted=booted)
+    if script_dir is not None:
+        path = os.path.join(script_dir, "guest.sh")
+        Path(path).write_text(script + "\n")
+        script = f"sh {shlex.quote(path)}"
+    argv += ["--exec", script]
     return argv
 
 
@@ -116,7 +126,7 @@ def run_in_vm(cmd: list[str], *, rwdirs: list[str], kvm: bool = False,
         with tempfile.TemporaryDirectory(prefix="drive-hil-vm-") as shared:
             booted = os.path.join(shared, "booted")
             argv = vm_argv(cmd, cwd=cwd, rwdirs=[cwd, *rwdirs, shared], kvm=kvm,
-                           booted=booted)
+                           booted=booted, script_dir=shared)
             code = _run_vm(argv, env, booted, deadline, boot_timeout_s)
         if code != BOOT_HUNG:
             return code
