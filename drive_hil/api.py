@@ -234,7 +234,12 @@ def run_processes(scenario: str | Path | Scenario, *, overrides: Sequence[str] =
         cmd += ["--wall-timeout", repr(float(wall_timeout_s))]
     for item in overrides:
         cmd += ["--set", item]
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    # run stops itself at its wall timeout; this bound only guards against a hung start
+    limit = (wall_timeout_s if wall_timeout_s is not None else 600.0) + 120.0
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=limit)
+    except subprocess.TimeoutExpired:
+        raise HilError(f"drive-hil run did not end within {limit:g} s") from None
     if r.returncode not in (0, 1) or not r.stdout.strip():
         lines = r.stderr.strip().splitlines()
         why = lines[-1].removeprefix("drive-hil: error: ") if lines else ""

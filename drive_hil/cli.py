@@ -213,16 +213,9 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     if args.command == "dbc":
         from drive_hil.dbcout import write_dbc
         from drive_hil.scenario import load_scenario
-        from drive_hil.wire.protocol import default_dbc_path
 
-        if args.scenario is None:
-            text = default_dbc_path().read_text()
-            if args.output:
-                Path(args.output).write_text(text)
-            else:
-                sys.stdout.write(text)
-            return 0
-        sys.stdout.write(write_dbc(load_scenario(args.scenario), args.output))
+        sc = load_scenario(args.scenario) if args.scenario is not None else None
+        sys.stdout.write(write_dbc(sc, args.output))
         return 0
     if args.command == "scenarios":
         from drive_hil.scenario import load_scenario, packaged_scenarios

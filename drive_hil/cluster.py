@@ -46,9 +46,10 @@ def local_cluster(workers: int | None = None) -> Any:
     dask, distributed = _dask()
     n = workers or max(2, (os.cpu_count() or 2) // 2)
     dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES})
+    # on loopback: a local cluster opens no port to the network
     return distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                     resources={RESOURCE: 1}, dashboard_address=None,
-                                    silence_logs=40)
+                                    host="127.0.0.1", silence_logs=40)
 
 
 def run_on_dask(cases: list[Any], scheduler: str, progress: bool,
@@ -65,10 +66,11 @@ def run_on_dask(cases: list[Any], scheduler: str, progress: bool,
     try:
         client = distributed.Client(cluster if cluster is not None else scheduler,
                                     timeout="20s")
-    except OSError as exc:
+    except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
         if cluster is not None:
             cluster.close()
-        raise HilError(f"--scheduler {scheduler}: cannot connect: {exc}") from exc
+        raise HilError(f"--scheduler {scheduler}: cannot connect: {exc} (an address is "
+                       "tcp://HOST:PORT, or 'local')") from exc
     rows: list[dict[str, Any] | None] = [None] * len(cases)
     try:
         slots = int(sum((w.get("resources") or {}).get(RESOURCE, 0)

@@ -54,8 +54,10 @@ def dbc_for(sc: Scenario) -> str:
     return text
 
 
-def write_dbc(sc: Scenario, out: str | None) -> str:
-    text = dbc_for(sc)
+def write_dbc(sc: Scenario | None, out: str | None) -> str:
+    """The DBC (with ``sc``'s cycle times; None: the shipped classic DBC as it is), written
+    to ``out``; returns the text when ``out`` is None, else ""."""
+    text = dbc_for(sc) if sc is not None else default_dbc_path().read_text()
     if out is None:
         return text
     try:

@@ -87,9 +87,11 @@ def test_workers_without_the_hil_resource_are_refused(tmp_path: Path) -> None:
         run_on_dask(_cases(1, tmp_path), cluster.scheduler_address, False, run_case)
 
 
-def test_an_unreachable_scheduler_is_one_line(tmp_path: Path) -> None:
+@pytest.mark.parametrize("address", ["tcp://127.0.0.1:9", "foo"])
+def test_an_unreachable_or_malformed_scheduler_is_one_line(tmp_path: Path,
+                                                           address: str) -> None:
     r = subprocess.run([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid", "run.seed=1,2",
-                        "--out", str(tmp_path / "x"), "--scheduler", "tcp://127.0.0.1:9"],
+                        "--out", str(tmp_path / "x"), "--scheduler", address],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     lines = r.stderr.strip().splitlines()

@@ -59,8 +59,12 @@ def test_dbc_for_a_2_ms_scenario_says_2_ms_and_for_the_seed_0_plus_100_us(
 
 def test_dbc_to_an_unwritable_place_is_one_line(tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("x")
-    r = _cli("dbc", "--scenario", "pmsm_seed", "-o", str(tmp_path / "afile" / "x.dbc"))
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    for scenario in (["--scenario", "pmsm_seed"], []):
+        r = _cli("dbc", *scenario, "-o", str(tmp_path / "afile" / "x.dbc"))
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    plain = _cli("dbc", "-o", str(tmp_path / "shipped.dbc"))
+    assert plain.returncode == 0
+    assert (tmp_path / "shipped.dbc").read_text() == (ROOT / "dbc" / "drive.dbc").read_text()
 
 
 def test_describe_gives_what_a_foreign_controller_needs(tmp_path: Path) -> None:
@@ -379,3 +383,34 @@ def test_the_datasheet_pages_are_what_describe_says(page: str, scenario: str) ->
     assert r.returncode == 0
     assert (ROOT / "docs" / "datasheets" / f"{page}.md").read_text() == r.stdout, (
         f"regenerate: drive-hil describe {scenario} --markdown > docs/datasheets/{page}.md")
+
+
+def test_the_receive_fault_link_passes_malformed_commands_through_untouched() -> None:
+    """A command of the wrong length reaches the node as it came (to be counted there): a
+    fault that edits bytes never meets a payload it cannot hold."""
+    import time
+
+    from drive_hil.api import load
+    from drive_hil.emulator.rxfaults import FaultyReceiveLink
+    from drive_hil.faults import WireFaults
+    from drive_hil.wire.protocol import Protocol
+
+    p = Protocol(0)
+    sc = load("pmsm_known", ['faults=[{kind="corrupt", target="command", '
+                             'applied_by="emulator", byte=7}]'])
+    faults = WireFaults(sc.faults, "command", 1, {n: c.frame_id for n, c in p.codecs.items()},
+                        on_receive=True)
+    good = bytes(p.command.pack(1, 5, 1.0, 2.0, 3.0, 1))
+    frames = [(0.0, p.command.frame_id, b"\x01", 0), (0.0, p.command.frame_id, good, 0)]
+
+    class Inner:
+        def recv(self, timeout: float | None) -> object:
+            return frames.pop(0) if frames else None
+
+    link = FaultyReceiveLink(Inner(), faults, p.command.frame_id,  # type: ignore[arg-type]
+                             p.command.length, p.COMMAND, lambda: 0.0, time.monotonic,
+                             lambda i, d: None)
+    first, second = link.recv(0.1), link.recv(0.1)
+    assert first is not None and first[2] == b"\x01"  # untouched, for the node to count
+    assert second is not None and second[2] != good  # a well-formed command: corrupted
+    assert faults.injected[0] == 1

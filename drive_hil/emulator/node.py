@@ -261,7 +261,7 @@ class EmulatorNode:
             from drive_hil.emulator.rxfaults import FaultyReceiveLink
 
             self.link = FaultyReceiveLink(self.link, self.rx_wire, p.command.frame_id,
-                                          p.COMMAND, lambda: self.sim_time,
+                                          p.command.length, p.COMMAND, lambda: self.sim_time,
                                           self.clock.wall_s, self._command_fault_injected)
         #: what the controller under test did about each injection: fault index -> counts;
         #: watched samples: k -> (fault index, direction) until the answer to k comes

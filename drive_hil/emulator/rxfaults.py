@@ -22,12 +22,14 @@ class FaultyReceiveLink:
     ``wall_s()`` the wall clock of delays; ``on_inject(i, data)`` is told of each injection
     and the command it hit."""
 
-    def __init__(self, inner: FrameLink, faults: WireFaults, cmd_id: int, name: str,
+    def __init__(self, inner: FrameLink, faults: WireFaults, cmd_id: int, length: int,
+                 name: str,
                  sim_time: Callable[[], float], wall_s: Callable[[], float],
                  on_inject: Callable[[int, bytes], None]) -> None:
         self.inner = inner
         self.faults = faults
         self.cmd_id = cmd_id
+        self.length = length
         self.name = name
         self.sim_time = sim_time
         self.wall_s = wall_s
@@ -71,7 +73,8 @@ class FaultyReceiveLink:
 
     def _take(self, frame: Frame) -> None:
         ts, fid, data, flags = frame
-        if fid != self.cmd_id:
+        if fid != self.cmd_id or len(data) != self.length:
+            # not a command, or one of a wrong length: the node counts it, no fault applies
             self._ready.append(frame)
             return
         before = len(self.faults.log)
