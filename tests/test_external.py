@@ -187,7 +187,8 @@ def test_the_period_is_on_the_bus_from_power_up() -> None:
     from drive_hil.api import load
     from drive_hil.wire.protocol import Protocol
 
-    sc = load("pmsm_known", ["run.duration_s=0.01", "run.startup_timeout_s=0.1",
+    # 0.3 s of INIT: about 15 offers 20 ms apart, of which a stalled host still sends 3
+    sc = load("pmsm_known", ["run.duration_s=0.01", "run.startup_timeout_s=0.3",
                              "run.control_period_s=2e-4"])
     bus = can.Bus(interface="virtual", channel="period-on-bus")
     sink = can.Bus(interface="virtual", channel="period-on-bus")
@@ -195,7 +196,7 @@ def test_the_period_is_on_the_bus_from_power_up() -> None:
         res = motors.emulator_node(sc, bus).run()  # nobody answers: INIT until the timeout
         p = Protocol(0)
         timing, states = [], []
-        while (m := sink.recv(0.1)) is not None:
+        while (m := sink.recv(0.3)) is not None:
             if m.arbitration_id == p.timing.frame_id:
                 timing.append(p.timing.decode_dict(m.data))
             elif m.arbitration_id == p.status.frame_id:
@@ -249,10 +250,10 @@ def test_a_live_view_joins_a_running_lockstep_run_by_its_namespace(tmp_path: Pat
                                    "can.logger", "-i", "udp_multicast", "-c",
                                    "239.74.163.2", "-f", str(log)],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(3.0)
+        # the viewer records until the run has ended, however fast or slow the host is
+        out, err = run.communicate(timeout=300)
         viewer.send_signal(2)
         viewer.wait(timeout=30)
-        out, err = run.communicate(timeout=120)
     finally:
         if run.poll() is None:
             run.kill()
