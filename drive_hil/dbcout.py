@@ -13,20 +13,26 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from drive_hil import motors
 from drive_hil.config import Scenario
 from drive_hil.errors import ConfigError
 from drive_hil.wire.protocol import default_dbc_path, load_database
 
 
-def frame_periods(sc: Scenario) -> dict[str, float]:
-    """The period of every periodic frame the scenario's nodes send [s]."""
+def frame_periods(sc: Scenario, sent_only: bool = False) -> dict[str, float]:
+    """The period of every periodic frame of the scenario's wire contract [s]; with
+    ``sent_only`` without ControllerEstimates when the scenario's control stage publishes
+    none (its motor kind decides: PMSM with every estimator off, SRM with a known model)."""
     cp = sc.run.control_period_s
     sensors = (("SensorSample",) if sc.run.frame_format == "fd"
                else ("EncoderSample", "PhaseCurrents"))
-    return {"VoltageCommand": cp, **dict.fromkeys(sensors, cp),
-            "EmulatorStatus": sc.run.status_period_s,
-            "EmulatorTiming": sc.run.status_period_s,
-            "ControllerEstimates": sc.controller.estimate.publish_period_s}
+    periods = {"VoltageCommand": cp, **dict.fromkeys(sensors, cp),
+               "EmulatorStatus": sc.run.status_period_s,
+               "EmulatorTiming": sc.run.status_period_s,
+               "ControllerEstimates": sc.controller.estimate.publish_period_s}
+    if sent_only and not motors.get(sc.motor.kind).stage(sc).publishes:
+        del periods["ControllerEstimates"]
+    return periods
 
 
 def _set(text: str, attr: str, frame_id: int, value: int) -> str:

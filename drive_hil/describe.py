@@ -56,10 +56,7 @@ def datasheet(sc: Scenario) -> dict[str, Any]:
     speed = _signal(p, sensor, "RotorSpeed")
     current = _signal(p, p.currents.name, "Current_a")
     volt = _signal(p, p.COMMAND, "Voltage_a")
-    periods = frame_periods(sc)
-    est = sc.controller.estimate
-    if not (est.load or est.flux or est.resistance) and sc.motor.kind == "pmsm":
-        periods.pop("ControllerEstimates", None)
+    periods = frame_periods(sc, sent_only=True)
     ids = {name: hex(fid) for name, fid in sorted(p.by_id_name.items(), key=lambda x: x[1])}
     sheet: dict[str, Any] = {
         "scenario": sc.name,

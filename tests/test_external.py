@@ -415,3 +415,18 @@ def test_the_receive_fault_link_passes_malformed_commands_through_untouched() ->
     assert first is not None and first[2] == b"\x01"  # untouched, for the node to count
     assert second is not None and second[2] != good  # a well-formed command: corrupted
     assert faults.injected[0] == 1
+
+
+@pytest.mark.parametrize(("scenario", "sets", "estimates"), [
+    ("pmsm_seed", [], True), ("pmsm_known", [], False),
+    ("srm_trapezoid", [], False), ("srm_trapezoid", ['controller.update_law="lyapunov"'], True)])
+def test_the_frames_sent_follow_the_control_stage(scenario: str, sets: list[str],
+                                                  estimates: bool) -> None:
+    """One rule for wcrt --scenario, describe and dbc: ControllerEstimates is sent when the
+    motor kind's control stage publishes estimates."""
+    from drive_hil.dbcout import frame_periods
+    from drive_hil.scenario import load_scenario
+
+    sc = load_scenario(scenario, sets)
+    assert ("ControllerEstimates" in frame_periods(sc, sent_only=True)) is estimates
+    assert "ControllerEstimates" in frame_periods(sc)  # the DBC carries its cycle anyway

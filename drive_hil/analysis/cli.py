@@ -94,19 +94,11 @@ def message_set(db: Any, axes: int, jitter_s: float, periods: dict[str, float] |
 
 def scenario_periods(path: str) -> tuple[dict[str, float], Any]:
     """The periods of the frames a scenario sends, and its run table."""
+    from drive_hil.dbcout import frame_periods
     from drive_hil.scenario import load_scenario
 
     sc = load_scenario(path)
-    cp = sc.run.control_period_s
-    est = sc.controller.estimate
-    sensors = (("SensorSample",) if sc.run.frame_format == "fd"
-               else ("EncoderSample", "PhaseCurrents"))
-    periods = {"VoltageCommand": cp, **dict.fromkeys(sensors, cp),
-               "EmulatorStatus": sc.run.status_period_s,
-               "EmulatorTiming": sc.run.status_period_s}
-    if est.load or est.flux or est.resistance:  # no estimator: the frame is never sent
-        periods["ControllerEstimates"] = est.publish_period_s
-    return periods, sc.run
+    return frame_periods(sc, sent_only=True), sc.run
 
 
 def run_wcrt(args: argparse.Namespace) -> int:
