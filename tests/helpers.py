@@ -49,3 +49,24 @@ def run_nodes(scenario: str | Scenario, overrides: list[str], channel: str,
         for b in (eb, cb):
             b.close() if hasattr(b, "close") else b.shutdown()
     return sc, e, out["c"]
+
+
+def against_a_foreign_controller(sc: Scenario, channel: str) -> tuple[Any, Any]:
+    """The emulator alone (drive_hil.api with only an emulator bus), against drive-hil's
+    controller on a bus of its own, standing for a controller under test: it applies no
+    fault (a controller under test would not). Returns (report, controller node)."""
+    import dataclasses
+
+    from drive_hil.api import run_in_process
+
+    eb, cb = virtual_bus(channel), virtual_bus(channel)
+    try:
+        foreign = motors.controller_node(dataclasses.replace(sc, faults=()), cb)
+        t = threading.Thread(target=foreign.run, daemon=True)
+        t.start()
+        rep = run_in_process(sc, emulator_bus=eb)
+        t.join(timeout=30)
+    finally:
+        eb.shutdown()
+        cb.shutdown()
+    return rep, foreign

@@ -6,18 +6,17 @@ import json
 import subprocess
 import sys
 import textwrap
-import threading
 from pathlib import Path
 from typing import Any
 
-import can
 import pytest
 
-from drive_hil import motors
 from drive_hil.api import Report, load, run_in_process, run_processes
 from drive_hil.errors import ConfigError, HilError
 from drive_hil.host import netns
 from drive_hil.pytest_plugin import BASE_PORT, PORTS_PER_WORKER, isolate
+
+from .helpers import against_a_foreign_controller
 
 SHORT = ["run.duration_s=0.3"]
 
@@ -75,20 +74,7 @@ def test_bad_input_through_the_api_raises_one_clear_error() -> None:
 
 
 def test_the_emulator_alone_on_a_callers_bus_against_a_foreign_controller() -> None:
-    sc = load("pmsm_known", SHORT)
-    channel = "api-foreign"
-    ebus = can.Bus(interface="virtual", channel=channel)
-    cbus = can.Bus(interface="virtual", channel=channel)
-    try:
-        # "foreign": a controller the API does not know of, running on its own bus object
-        foreign = motors.controller_node(sc, cbus)
-        t = threading.Thread(target=foreign.run, daemon=True)
-        t.start()
-        rep = run_in_process(sc, emulator_bus=ebus)
-        t.join(timeout=30)
-    finally:
-        ebus.shutdown()
-        cbus.shutdown()
+    rep, _ = against_a_foreign_controller(load("pmsm_known", SHORT), "api-foreign")
     assert rep.passed, (rep.failed_criteria, rep.problems)
     assert rep["controller"] is None and rep["processes"]["controller"] is None
 

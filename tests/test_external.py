@@ -276,32 +276,15 @@ FAULTY = ["run.duration_s=0.3", "criteria.lost_frames=100000",
 
 
 def _against_a_foreign_controller(fault: str) -> dict:
-    """The emulator alone (API: only an emulator bus) against a controller that applies no
-    fault itself, as a controller under test would not."""
-    import dataclasses
-    import threading
+    from drive_hil.api import load
 
-    import can
-
-    from drive_hil import motors
-    from drive_hil.api import load, run_in_process
+    from .helpers import against_a_foreign_controller
 
     sc = load("pmsm_known", [*FAULTY, f"faults=[{fault}]"])
-    channel = f"rx-fault-{abs(hash(fault))}"
-    eb = can.Bus(interface="virtual", channel=channel)
-    cb = can.Bus(interface="virtual", channel=channel)
-    try:
-        foreign = motors.controller_node(dataclasses.replace(sc, faults=()), cb)
-        th = threading.Thread(target=foreign.run, daemon=True)
-        th.start()
-        rep = run_in_process(sc, emulator_bus=eb)
-        th.join(timeout=30)
-    finally:
-        eb.shutdown()
-        cb.shutdown()
+    rep, foreign = against_a_foreign_controller(sc, f"rx-fault-{abs(hash(fault))}")
     assert foreign.wire.injected == {}  # the controller applied nothing
     (entry,) = rep["faults"]
-    return entry
+    return dict(entry)
 
 
 @pytest.mark.parametrize("kind", ["drop", "wrong_crc", "corrupt", "duplicate", "wrong_counter"])
