@@ -21,10 +21,12 @@ processes on udp_multicast (in a private network namespace) or socketcan, with t
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -41,6 +43,7 @@ from drive_hil.config import Scenario
 from drive_hil.errors import HilError
 from drive_hil.faults import with_fault_roles
 from drive_hil.jsonout import dumps
+from drive_hil.runner import interruptible
 from drive_hil.scenario import load_scenario, resolve_scenario
 
 __all__ = ["Criterion", "Report", "load", "run_in_process", "run_processes"]
@@ -170,7 +173,12 @@ def run_in_process(scenario: str | Path | Scenario, *, overrides: Sequence[str] 
         thread = threading.Thread(target=control, name="drive-hil controller", daemon=True)
         if controller is not None:
             thread.start()
-        emu = emulator.run()
+        # Ctrl-C or SIGTERM end the run as in `drive-hil run`: outputs off, the controller
+        # told, a report with ended_by "interrupted" (signal handlers: main thread only)
+        stoppable = (interruptible() if threading.current_thread() is threading.main_thread()
+                     else contextlib.nullcontext())
+        with stoppable:
+            emu = emulator.run()
         if controller is not None:
             # the controller ends on FINISHED or, failing that, on its peer timeout
             thread.join(timeout=sc.run.peer_timeout_s + 30.0)
@@ -203,6 +211,10 @@ def _report(sc: Scenario, bus: can.BusABC, emu: Any, ctrl: Any,
                          "controller": os.getpid() if ctrl is not None else None},
                         emu.wall_time_s, problems)
     data["ended_by"] = emu.exit_reason
+    if emu.interrupted_by is not None:
+        data["problems"] = [f"interrupted by {signal.Signals(emu.interrupted_by).name}",
+                            *data["problems"]]
+        data["passed"] = False
     data["in_process"] = True
     report = Report(json.loads(Report(data).to_json(indent=None)))
     if out is not None:

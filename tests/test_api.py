@@ -9,6 +9,7 @@ import textwrap
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from drive_hil.api import Report, load, run_in_process, run_processes
@@ -109,3 +110,31 @@ def test_run_processes_is_drive_hil_run(tmp_path: Path) -> None:
     assert (tmp_path / "run" / "frames.blf").exists()
     with pytest.raises(HilError, match=r"run\.seed: must be >= 0"):
         run_processes("pmsm_known", overrides=["run.seed=-1"], out=tmp_path / "bad")
+
+
+def test_ctrl_c_ends_an_in_process_run_with_its_records(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    script = tmp_path / "long.py"
+    out_dir = tmp_path / "run"
+    script.write_text(textwrap.dedent(f"""\
+        from drive_hil.api import load, run_in_process
+        sc = load("pmsm_seed", overrides=["run.duration_s=60"])
+        print("go", flush=True)
+        rep = run_in_process(sc, out={str(out_dir)!r})
+        print(rep["ended_by"], rep.passed, rep.cycles)
+        """))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "go"
+    time.sleep(1.0)  # inside the run (it lasts minutes), however far it has come
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    ended_by, passed, cycles = out.split()
+    assert ended_by == "interrupted" and passed == "False" and int(cycles) < 600_000
+    rep = Report.load(tmp_path / "run" / "report.json")
+    assert rep.problems[0] == "interrupted by SIGINT"
+    with np.load(tmp_path / "run" / "trace.npz") as z:
+        assert z["t"].size == int(cycles)  # the trace so far, every row
