@@ -56,6 +56,9 @@ class MemoryRecorder:
     def row(self, values: tuple[float, ...]) -> None:
         self.rows.append(values)
 
+    def rows_recorded(self) -> int:
+        return len(self.rows)
+
     def trace(self) -> dict[str, np.ndarray]:
         arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(self.trace_names))
         return {k: arr[:, i].copy() for i, k in enumerate(self.trace_names)}
@@ -94,6 +97,12 @@ class StreamRecorder:
         self._n_frames += 1
         if self._n_frames >= self.block:
             self._flush_frames()
+
+    def rows_recorded(self) -> int:
+        """Rows in the spool and in the block: what the trace will hold. Counted from the
+        values themselves (one extend per row, which a signal cannot split), so that it is
+        right whenever a signal stops the run."""
+        return self.row_count + len(self._rows) // len(self.trace_names)
 
     def row(self, values: tuple[float, ...]) -> None:
         self._rows.extend(values)

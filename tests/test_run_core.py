@@ -143,3 +143,54 @@ def test_a_full_disk_gives_one_clear_line_per_process_and_exit_2(tmp_path: Path)
     lines = r.stderr.strip().splitlines()
     assert lines and all(ln.startswith("drive-hil: error: cannot write ") for ln in lines), lines
     assert "No space left on device" in lines[0]
+
+
+@pytest.mark.parametrize("streamed", [False, True])
+def test_a_signal_inside_a_period_counts_the_periods_the_trace_holds(
+        tmp_path: Path, streamed: bool) -> None:
+    """SIGINT may land while a period integrates, after its trace row was recorded: the
+    report's cycles are then the rows the trace holds, not one fewer."""
+    import signal
+    import threading
+
+    from drive_hil import motors
+    from drive_hil.errors import Interrupted
+    from drive_hil.records import StreamRecorder, finalize
+    from drive_hil.scenario import load_scenario
+
+    sc = load_scenario("pmsm_known", ["run.duration_s=0.1"])
+    plant = motors.get("pmsm").plant(sc)
+    real = plant.stepper
+
+    def stepper() -> Any:
+        step, calls = real(), [0]
+
+        def interrupted_on_the_500th(x: Any, u: Any) -> Any:
+            calls[0] += 1
+            if calls[0] == 500:  # the signal arrives in the middle of this period
+                raise Interrupted(signal.SIGINT)
+            return step(x, u)
+        return interrupted_on_the_500th
+
+    plant.stepper = stepper  # type: ignore[method-assign]
+    rec = StreamRecorder(tmp_path, plant.trace_names) if streamed else None
+    eb = can.Bus(interface="virtual", channel=f"sig-mid-{streamed}")
+    cb = can.Bus(interface="virtual", channel=f"sig-mid-{streamed}")
+    try:
+        ctrl = motors.controller_node(sc, cb)
+        th = threading.Thread(target=ctrl.run, daemon=True)
+        th.start()
+        emu = motors.emulator_node(sc, eb, plant=plant, **({"recorder": rec} if rec else {}))
+        res = emu.run()
+        th.join(timeout=30)
+    finally:
+        eb.shutdown()
+        cb.shutdown()
+    assert res.exit_reason == "interrupted" and res.cycles == 500
+    if rec is not None:
+        rec.close()
+        finalize(tmp_path, sc.run.log_file)
+        with np.load(tmp_path / "trace.npz") as z:
+            assert z["t"].size == res.cycles
+    else:
+        assert res.trace["t"].size == res.cycles

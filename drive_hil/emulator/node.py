@@ -572,7 +572,9 @@ class EmulatorNode:
         with contextlib.suppress(OSError, Interrupted):
             for _ in range(3):
                 self._send_status(self.cycle * self.dt)
-        return self._result("interrupted", self.cycle)
+        # the periods in the trace: the signal may land between a period's trace row and
+        # the loop's count of it
+        return self._result("interrupted", self.rec.rows_recorded())
 
     def _run(self, x: tuple[float, ...]) -> EmulatorResult:
         sc, clock = self.sc, self.clock
