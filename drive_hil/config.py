@@ -75,6 +75,13 @@ class RunConfig:
     #: emulator in lockstep latches PEER_LOST)
     peer_timeout_s: float = field(default=3.0, metadata=_pos() | {"max": 86400.0})
     status_period_s: float = field(default=0.01, metadata=_pos())
+    #: real time: the share of control periods the rig may fail to serve on time (a tick
+    #: that wakes more than a period late is an overrun, each period it could not serve
+    #: counted) before the run ends as ``rig_overrun`` (exit 3): the host, not the controller
+    max_overrun_rate: float = field(default=0.001, metadata={"min": 0.0, "max": 1.0})
+    #: real time: seconds of the host's timer floor measured at the run's rate before it
+    #: starts (drive-hil doctor's measurement), reported beside the run's own late rate
+    floor_s: float = field(default=0.5, metadata={"min": 0.0, "max": 60.0})
     #: real time: busy-wait this long before each tick for a precise start (costs CPU)
     spin_us: float = field(default=0.0, metadata={"min": 0.0, "max": 10000.0})
     log_file: str = "frames.blf"

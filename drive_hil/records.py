@@ -59,6 +59,17 @@ class MemoryRecorder:
     def rows_recorded(self) -> int:
         return len(self.rows)
 
+    def add_block(self, frames: bytes, rows: bytes, n_rows: int) -> None:
+        """Frames in the spool format and float64 rows (the compiled engine's records)."""
+        if frames:
+            for r in np.frombuffer(frames, dtype=FRAME_DTYPE):
+                n = int(r["len"])
+                self.frames.append((float(r["ts"]), int(r["id"]), bytes(r["data"])[:n],
+                                    bool(r["flags"] & RX)))
+        if n_rows:
+            arr = np.frombuffer(rows, dtype="<f8").reshape(n_rows, -1)
+            self.rows.extend(tuple(float(v) for v in row) for row in arr)
+
     def trace(self) -> dict[str, np.ndarray]:
         arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(self.trace_names))
         return {k: arr[:, i].copy() for i, k in enumerate(self.trace_names)}
@@ -109,6 +120,26 @@ class StreamRecorder:
         self._n_rows += 1
         if self._n_rows >= self.block:
             self._flush_rows()
+
+    def add_block(self, frames: bytes, rows: bytes, n_rows: int) -> None:
+        """Frames already in the spool format and float64 rows (the compiled engine's
+        records): written as they are, after what this recorder holds."""
+        if frames:
+            if self._n_frames:
+                self._flush_frames()
+            try:
+                self._ff.write(frames)
+            except OSError as exc:
+                raise _io_error(self.frames_path, exc) from exc
+            self.frame_count += len(frames) // _FRAME.size
+        if n_rows:
+            if self._n_rows:
+                self._flush_rows()
+            try:
+                self._tf.write(rows)
+            except OSError as exc:
+                raise _io_error(self.trace_path, exc) from exc
+            self.row_count += n_rows
 
     def _flush_frames(self) -> None:
         try:

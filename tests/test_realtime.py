@@ -49,7 +49,9 @@ def test_realtime_1khz_for_seconds_loses_no_frame(tmp_path: Path) -> None:
     # the candump-format recording analyzes to the same picture
     a = drive_hil("analyze", str(tmp_path / "frames.log"), "--cycle-us", "1000", "--json")
     res = json.loads(a.stdout)
-    assert res["messages"]["EncoderSample"]["count"] >= 4000
+    # every period but those the rig overran (their samples are never published)
+    skipped = rep["emulator"]["overrun"]["periods"]
+    assert res["messages"]["EncoderSample"]["count"] >= 4000 - skipped
     # median: the start-up handshake re-offers sample 0 every 20 ms before the clock starts
     assert res["messages"]["EncoderSample"]["cycle_time_s"]["p50"] == pytest.approx(1e-3,
                                                                                       rel=0.02)
@@ -135,8 +137,11 @@ def test_kill_controller_in_realtime_reaches_safe_state_in_watchdog_time(tmp_pat
     final = [e for e in rep["events"] if e["event"] == "safe_state"][-1]
     assert final["fault"] in ("COMMAND_TIMEOUT", "OVERCURRENT")
     t, last = final["at_s"], final["last_command_s"]
-    # (when the kill lands in simulated time depends on how fast the processes started)
-    assert 0.0 < last < t <= last + (40 + 1) * 5e-4 + 1e-9
+    # (when the kill lands in simulated time depends on how fast the processes started); a
+    # period whose sample the rig itself published late does not count against the
+    # controller, so the watchdog waits that much longer
+    rig_late = rep["emulator"]["commands"]["emulator_misses"]
+    assert 0.0 < last < t <= last + (40 + 1 + rig_late) * 5e-4 + 1e-9
 
 
 def test_kill_emulator_the_controller_stops_and_run_fails_clearly(tmp_path: Path) -> None:

@@ -124,6 +124,10 @@ class EmulatorResult:
     sensor_saturation: dict[str, list[float]] = field(default_factory=dict)
     #: fault index -> what the controller did about its injections (reaction -> count)
     fault_reactions: dict[int, dict[str, int]] = field(default_factory=dict)
+    #: real time: the engine that ran, the rig's overruns, the host's floor before the run
+    engine: dict[str, str] = field(default_factory=dict)
+    overrun: dict[str, Any] = field(default_factory=dict)
+    floor: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -166,6 +170,9 @@ class EmulatorResult:
             # the commands that came after their deadline (commands.late)
             out["emulator_late_ticks"] = self.tick_misses
             out["commands"]["emulator_misses"] = self.emulator_misses
+            out["engine"] = self.engine
+            out["overrun"] = self.overrun
+            out["floor"] = self.floor
         return out
 
 
@@ -273,6 +280,19 @@ class EmulatorNode:
         tm = scenario.timing
         self.cmd_monitor = CycleMonitor(self.dt, tm.rel_tolerance, tm.abs_min_s, tm.abs_max_s,
                                         tm.timeout_cycles)
+        #: real time: the engine that ran (drive_hil.emulator.engine), the rig's overruns and
+        #: the host's timer floor measured before the run
+        self.engine: Any = None
+        self.overrun = {"events": 0, "periods": 0, "worst_ns": 0}
+        self.floor: dict[str, Any] = {}
+        self.final_state: tuple[float, ...] | None = None
+
+    def overrun_rate(self, n_done: int) -> float:
+        """The share of the run's periods the rig could not serve on time."""
+        return self.overrun["periods"] / n_done if n_done else 0.0
+
+    def progress_bar(self, total: int) -> Any:
+        return _progress(total, self.progress)
 
     # ------------------------------------------------------------------ frames out
     def _send(self, name: str, *values: float) -> None:
@@ -557,6 +577,7 @@ class EmulatorNode:
                        "would_miss": 0, "reoffers": 0, "emulator_misses": 0}
         self.cycle = 0
         self.heard_ns = clock.now_ns()
+        self.overrun = {"events": 0, "periods": 0, "worst_ns": 0}
         try:
             return self._run(x)
         except Interrupted as stop:
@@ -578,6 +599,11 @@ class EmulatorNode:
 
     def _run(self, x: tuple[float, ...]) -> EmulatorResult:
         sc, clock = self.sc, self.clock
+        if sc.run.mode == "realtime" and sc.run.floor_s > 0:
+            from drive_hil.emulator.engine import timer_floor
+
+            # the host's timer floor at this rate, beside the run's own late rate
+            self.floor = timer_floor(1.0 / self.dt, sc.run.floor_s)
         first, sent_ns = self._handshake(x)
         if first is None:
             self.state, self.fault = self.S.SAFE_STATE, self.F.COMMAND_TIMEOUT
@@ -596,7 +622,9 @@ class EmulatorNode:
             gc_was = gc.isenabled()
             gc.disable()
             try:
-                n_done = self._run_realtime(x, first)
+                from drive_hil.emulator.engine import run_realtime
+
+                n_done = run_realtime(self, x, first, sent_ns)
             finally:
                 if gc_was:
                     gc.enable()
@@ -605,6 +633,8 @@ class EmulatorNode:
         reason = "finished"
         if self.events and any(e["event"] == "safe_state" for e in self.events):
             reason = "safe_state" if self.state is self.S.SAFE_STATE else "finished"
+        if sc.run.mode == "realtime" and self.overrun_rate(n_done) > sc.run.max_overrun_rate:
+            reason = "rig_overrun"  # the host could not hold the period: the rig's verdict
         if self.state is self.S.RUNNING:
             self.state = self.S.FINISHED
         for _ in range(3):  # tell the controller; repeated in case one is lost
@@ -711,128 +741,6 @@ class EmulatorNode:
             self.counts["reoffers"] += 1
             self._send_sensors(seq, x, t)
 
-    def _run_realtime(self, x: tuple[float, ...], first: tuple[float, ...]) -> int:
-        sc, clock, dt, link = self.sc, self.clock, self.dt, self.link
-        modulo, delta, i_seq = self.proto.seq_modulo, self.proto.seq_delta, self.i_answers
-        n = sc.cycles
-        status_every = max(1, round(sc.run.status_period_s / dt))
-        watchdog = sc.run.watchdog_periods
-        period_ns = round(dt * 1e9)
-        spin_ns = round(sc.run.spin_us * 1e3)
-        step = self.plant.stepper()
-        bar = _progress(n, self.progress)
-        sent = [0] * modulo  # send time of each sample's PhaseCurrents, by seq
-        u = self._apply(first)
-        newest = 0  # newest sample answered by a valid command: the handshake answered 0
-        newest_cmd: tuple[float, ...] | None = first
-        applied = -1  # so that tick 1 applies it as the answer to sample 0
-        no_new = 0
-        t0 = clock.now_ns()
-        due = t0
-        reset_after = sc.run.watchdog_periods  # ticks a reset must hold before re-arming
-        # frames carry wall-clock stamps (the kernel's where the link has them): the offset
-        # puts them on this clock, so a command's lateness is its arrival against its deadline
-        wall_to_clock = clock.now_ns() - round(clock.wall_s() * 1e9)
-        # a sample published later than this after its tick is the emulator's lateness
-        late_publication_ns = period_ns // 2
-        for k in range(1, n + 1):
-            self.cycle = k - 1
-            due += period_ns
-            while True:  # until tick k take commands as they come, and drain the bus even
-                # when this tick is late: a late emulator must not leave commands unread
-                now = clock.now_ns()
-                rem = due - now - spin_ns
-                frame = link.recv(rem * 1e-9 if rem > 0 else 0.0)
-                if frame is None:
-                    if rem <= 0:
-                        break
-                    continue
-                rx_ns = round(frame[0] * 1e9) + wall_to_clock
-                read_ns = clock.now_ns()
-                if not read_ns - 1_000_000_000 < rx_ns <= read_ns:
-                    rx_ns = read_ns  # no usable stamp: the time it was read
-                cmd = self._classify(frame)
-                if cmd is None:
-                    continue
-                self.cmd_monitor.frame(rx_ns * 1e-9)
-                d = delta(int(cmd[i_seq]), (k - 1) % modulo)
-                if d > 0:
-                    self.rx.future_command += 1
-                    continue
-                answered = k - 1 + d
-                if answered < 0:
-                    self.rx.stale_command += 1
-                    continue
-                sent_ns = sent[answered % modulo]
-                self.latency.add(rx_ns - sent_ns)
-                # the answer to j is due at tick j+1; when the emulator published sample j more
-                # than half a period late (its miss, below), a period after the publication
-                published_late = sent_ns - (t0 + answered * period_ns)
-                due_ns = t0 + (answered + 1) * period_ns + (
-                    published_late if published_late > late_publication_ns else 0)
-                if rx_ns > due_ns:
-                    self.counts["late"] += 1
-                if answered > newest or newest_cmd is None:
-                    newest, newest_cmd = answered, cmd
-                else:
-                    self.rx.stale_command += 1
-            if spin_ns:
-                while clock.now_ns() < due:
-                    pass
-            late = clock.now_ns() - due
-            self.lateness.add(late if late > 0 else 0)
-            if late > period_ns:
-                self.tick_misses += 1
-            if self.wire.active:
-                self._flush_delayed()
-            t_prev = (k - 1) * dt
-            self.sim_time = t_prev
-            x = self._advance(x, u, t_prev, step)
-            self.cycle = k  # periods recorded
-            t = k * dt
-            self.sim_time = t
-            if k == n:
-                break
-            # the command for k..k+1: the newest valid one (zero-order hold otherwise)
-            if newest != k - 1:  # sample k-1 not answered by its deadline: whose fault?
-                if sent[(k - 1) % modulo] > t0 + (k - 1) * period_ns + late_publication_ns:
-                    self.counts["emulator_misses"] += 1  # we published it late
-                else:
-                    self.counts["misses"] += 1
-            if newest_cmd is not None and newest > applied:
-                u = self._apply(newest_cmd)
-                applied = newest
-                no_new = 0
-            else:
-                no_new += 1
-                self.commands_lost += 1
-                if no_new >= watchdog:
-                    why = self.evidence()
-                    self._enter_safe(t, self.F.COMMAND_TIMEOUT,
-                                     f"no valid command for {watchdog} periods"
-                                     + (f" ({why})" if why else ""))
-            self._trip(x, t)
-            if self.reset_requested:
-                self.reset_requested = False
-                if self.state is self.S.SAFE_STATE:
-                    self._leave_safe(t)
-                    no_new = -reset_after  # the controller needs a moment to answer again
-                    # never resurrect the command held when the fault came: start from zero
-                    # voltage and take only commands newer than now
-                    u = self.plant.outputs_off()
-                    applied = newest
-            if k % status_every == 0:
-                self._send_status(t)
-            self._send_sensors(k % modulo, x, t)
-            sent[k % modulo] = clock.now_ns()
-            if bar is not None and k & 255 == 0:
-                bar.update(256)
-        if bar is not None:
-            bar.close()
-        # commands never received are the misses that did not come late
-        self.commands_lost = max(0, self.counts["misses"] - self.counts["late"])
-        return n
-
     def _result(self, exit_reason: str, n_done: int) -> EmulatorResult:
         wall = (self.clock.now_ns() - self.wall0) * 1e-9
         self.rec.flush()
@@ -870,7 +778,16 @@ class EmulatorNode:
             frames=self.rec.frames if isinstance(self.rec, MemoryRecorder) else [],
             sensor_saturation=self.saturation,
             fault_reactions=self._final_reactions(),
+            engine=self.engine.summary() if self.engine is not None else {},
+            overrun=self._overrun_summary(n_done), floor=self.floor,
         )
+
+    def _overrun_summary(self, n_done: int) -> dict[str, Any]:
+        o = self.overrun
+        return {"periods": o["periods"], "events": o["events"],
+                "worst_late_us": round(o["worst_ns"] * 1e-3, 1),
+                "rate": round(self.overrun_rate(n_done), 6),
+                "max_rate": self.sc.run.max_overrun_rate}
 
     def _final_reactions(self) -> dict[int, dict[str, int]]:
         for entries in self._watch.values():  # no valid answer came for these samples

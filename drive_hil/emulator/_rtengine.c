@@ -1,0 +1,1766 @@
+/* The compiled tick engine of drive-hil's emulator (optional; drive_hil/emulator/engine.py
+ * falls back to the pure-Python engine where this module is not built).
+ *
+ * Everything that happens once per control period runs here: the sleep to an absolute
+ * deadline, draining and classifying the commands (ID, length, E2E CRC and counter,
+ * sequence), choosing the command, stepping the plant, packing and sending the sensor frames,
+ * and the records (trace rows, frames) in two buffers that Python streams to the spools.
+ * What happens rarely returns to Python as an event and the loop resumes where it stopped:
+ * a frame that is not a command, a status period, a trip, the watchdog, full record buffers.
+ *
+ * The arithmetic is the Python engine's, operation for operation (the PMSM and SRM fast
+ * steppers of drive_hil/emulator/plant/), and the module is compiled with -ffp-contract=off
+ * so that no multiply-add is fused: both engines give the same trace to the last bit
+ * (tests/test_engine.py).
+ *
+ * Wire formats: python-can's udp_multicast datagram (a msgpack map laid out as python-can
+ * writes it; any other layout goes to Python's decoder) and SocketCAN's can_frame and
+ * canfd_frame. The message layouts come from the DBC through drive_hil.wire.protocol.Codec.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <arpa/inet.h>
+#include <errno.h>
+#include <math.h>
+#include <sched.h>
+#include <netinet/in.h>
+#include <signal.h>
+#include <stdint.h>
+#include <string.h>
+#include <sys/prctl.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+
+#define MAX_SIGS 16
+#define MAX_PAYLOAD 64
+#define SPOOL_FRAME 78 /* "<dIBB64s": timestamp, CAN ID, length, flags, payload */
+#define ROW_MAX 16
+#define FLAG_EXTENDED 1
+#define FLAG_REMOTE 2
+#define FLAG_ERROR 4
+#define FLAG_FD 8
+#define CAN_EFF_FLAG 0x80000000U
+#define CAN_RTR_FLAG 0x40000000U
+#define CAN_ERR_FLAG 0x20000000U
+#define CAN_EFF_MASK 0x1FFFFFFFU
+#define CANFD_BRS 0x01
+#define E2E_MODULO 15
+#define ECHO_CAP 65536 /* power of two */
+#define ECHO_WINDOW_NS 2000000000LL
+
+/* events returned to Python by run() */
+enum { EV_DONE = 0, EV_FRAME = 1, EV_RAW = 2, EV_STATUS = 3, EV_SAFE = 4, EV_RESET = 5,
+       EV_FLUSH = 6, EV_SEND_ERROR = 7, EV_CLIPPED = 8 };
+/* why the safe state was entered (EV_SAFE) */
+enum { SAFE_OVERCURRENT = 1, SAFE_OVERSPEED = 2, SAFE_WATCHDOG = 3 };
+/* where run() resumes inside a tick */
+enum { PH_START = 0, PH_RECV, PH_TRIP, PH_RESET, PH_STATUS, PH_SENSORS, PH_END_OF_TICK,
+       PH_FINISHED };
+/* reject reasons counted here, in drive_hil.emulator.node.RxCounters' names */
+enum { R_WRONG_LENGTH = 0, R_WRONG_CRC, R_OUT_OF_RANGE, R_E2E_SEQUENCE, R_STALE, R_FUTURE,
+       R_FOREIGN_SENDER, R_COUNT };
+static const char *REASON_NAMES[R_COUNT] = {"wrong_length", "wrong_crc", "out_of_range",
+                                            "e2e_sequence", "stale_command", "future_command",
+                                            "foreign_sender"};
+enum { E2E_OK = 0, E2E_REPEATED, E2E_OKSOMELOST, E2E_WRONGSEQUENCE, E2E_WRONGCRC,
+       E2E_NONEWDATA, E2E_STATES };
+
+/* ------------------------------------------------------------------ CRC-8 SAE J1850 */
+static uint8_t CRC_TABLE[256];
+
+static void crc_init(void) {
+  for (int i = 0; i < 256; i++) {
+    uint8_t c = (uint8_t)i;
+    for (int b = 0; b < 8; b++) c = (uint8_t)((c & 0x80) ? (c << 1) ^ 0x1D : c << 1);
+    CRC_TABLE[i] = c;
+  }
+}
+
+/* AUTOSAR E2E profile 1, both data-id bytes: CRC-8 (0x1D) from 0 over the id's low byte,
+ * its high byte and the payload after the CRC byte (the autosar-e2e package's result). */
+static uint8_t p01_crc(const uint8_t *data, int n, uint32_t data_id) {
+  uint8_t c = 0;
+  c = CRC_TABLE[c ^ (uint8_t)(data_id & 0xFF)];
+  c = CRC_TABLE[c ^ (uint8_t)((data_id >> 8) & 0xFF)];
+  for (int i = 1; i < n; i++) c = CRC_TABLE[c ^ data[i]];
+  return c;
+}
+
+/* ------------------------------------------------------------------ codecs from the DBC */
+typedef struct {
+  int start, length, is_signed, plain; /* plain: scale 1 and offset 0 (Python: int(v)) */
+  double scale, offset, lo, hi;
+} Sig;
+
+typedef struct {
+  uint32_t frame_id;
+  int length, nsig, counter_idx, crc_idx;
+  Sig sig[MAX_SIGS];
+} Msg;
+
+static void put_bits(uint8_t *buf, int start, int length, uint64_t raw) {
+  for (int i = 0; i < length; i++) {
+    int pos = start + i;
+    if ((raw >> i) & 1U)
+      buf[pos >> 3] |= (uint8_t)(1U << (pos & 7));
+  }
+}
+
+static uint64_t get_bits(const uint8_t *buf, int start, int length) {
+  uint64_t raw = 0;
+  for (int i = 0; i < length; i++) {
+    int pos = start + i;
+    if ((buf[pos >> 3] >> (pos & 7)) & 1U) raw |= (uint64_t)1 << i;
+  }
+  return raw;
+}
+
+/* Pack physical values (by signal index; the E2E signals' entries are ignored) with the
+ * counter: the compiled Python codec's arithmetic (round half to even, as Python's round).
+ * Returns -1 - (signal index) for a value outside the DBC range. */
+static int msg_pack(const Msg *m, int counter, const double *v, uint8_t *out) {
+  memset(out, 0, (size_t)m->length);
+  for (int i = 0; i < m->nsig; i++) {
+    const Sig *s = &m->sig[i];
+    uint64_t mask = s->length >= 64 ? ~(uint64_t)0 : (((uint64_t)1 << s->length) - 1);
+    if (i == m->crc_idx) continue;
+    if (i == m->counter_idx) {
+      put_bits(out, s->start, s->length, (uint64_t)counter & mask);
+      continue;
+    }
+    double x = v[i];
+    if (!(s->lo <= x && x <= s->hi)) return -1 - i;
+    int64_t r = s->plain ? (int64_t)x : (int64_t)nearbyint((x - s->offset) / s->scale);
+    put_bits(out, s->start, s->length, (uint64_t)r & mask);
+  }
+  out[0] = p01_crc(out, m->length, m->frame_id);
+  return 0;
+}
+
+/* Check and unpack: 0 and the values of every signal, or a reject reason. */
+static int msg_check(const Msg *m, const uint8_t *data, int n, double *v) {
+  if (n != m->length) return R_WRONG_LENGTH + 1;
+  if (data[0] != p01_crc(data, n, m->frame_id)) return R_WRONG_CRC + 1;
+  for (int i = 0; i < m->nsig; i++) {
+    const Sig *s = &m->sig[i];
+    uint64_t raw = get_bits(data, s->start, s->length);
+    double x;
+    if (s->is_signed) {
+      int64_t r = (int64_t)raw;
+      if (raw & ((uint64_t)1 << (s->length - 1))) r -= (int64_t)1 << s->length;
+      x = (double)r;
+    } else {
+      x = (double)raw;
+    }
+    if (!s->plain) x = x * s->scale + s->offset;
+    if (!(s->lo <= x && x <= s->hi)) return R_OUT_OF_RANGE + 1;
+    v[i] = x;
+  }
+  return 0;
+}
+
+/* ------------------------------------------------------------------ E2E receiver */
+typedef struct {
+  int last, candidate; /* -1: none */
+  long long lost;
+  long long counts[E2E_STATES];
+  int max_delta;
+} E2ERx;
+
+static int e2e_check(E2ERx *r, int counter, int crc_valid) {
+  int st;
+  if (!crc_valid || counter < 0 || counter >= E2E_MODULO) {
+    st = E2E_WRONGCRC;
+  } else if (r->last < 0) {
+    st = E2E_OK;
+    r->last = counter;
+  } else {
+    int delta = ((counter - r->last) % E2E_MODULO + E2E_MODULO) % E2E_MODULO;
+    if (delta == 0) st = E2E_REPEATED;
+    else if (delta == 1) st = E2E_OK;
+    else if (delta <= r->max_delta) {
+      st = E2E_OKSOMELOST;
+      r->lost += delta - 1;
+    } else if (r->candidate >= 0 &&
+               ((counter - r->candidate) % E2E_MODULO + E2E_MODULO) % E2E_MODULO == 1) {
+      st = E2E_OK;
+      r->lost += ((r->candidate - r->last - 1) % E2E_MODULO + E2E_MODULO) % E2E_MODULO;
+    } else {
+      st = E2E_WRONGSEQUENCE;
+    }
+    if (st == E2E_WRONGSEQUENCE) {
+      r->candidate = counter;
+    } else if (st != E2E_REPEATED) {
+      r->last = counter;
+      r->candidate = -1;
+    }
+  }
+  r->counts[st]++;
+  return st;
+}
+
+/* ------------------------------------------------------------------ durations */
+/* drive_hil.timing.Durations' bins: 1 % wide from 100 ns, counted here, merged in Python */
+#define DUR_LO 100.0
+typedef struct {
+  long long *counts;
+  int bins;
+  long long count, max;
+  double inv_log_ratio;
+} Dur;
+
+static void dur_add(Dur *d, long long ns) {
+  d->count++;
+  if (ns > d->max) d->max = ns;
+  int i = ns <= 100 ? 0 : (int)(log((double)ns * 0.01) * d->inv_log_ratio) + 1;
+  d->counts[i < d->bins ? i : d->bins - 1]++;
+}
+
+/* ------------------------------------------------------------------ clocks */
+static inline long long mono_ns(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
+}
+
+static inline double wall_s(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_REALTIME, &t);
+  return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
+
+static void ns_to_ts(long long ns, struct timespec *ts) {
+  ts->tv_sec = (time_t)(ns / 1000000000LL);
+  ts->tv_nsec = (long)(ns % 1000000000LL);
+}
+
+/* ------------------------------------------------------------------ plants */
+enum { MOTOR_PMSM = 0, MOTOR_SRM = 1 };
+typedef struct {
+  int motor, substeps;
+  double dt, h, h2, h6;
+  /* PMSM */
+  double n_p, r_s, l_d, l_q, psi, b, ild, ilq, ij, kt, dl;
+  /* SRM */
+  double n_r, r, psi_s, a0, a1, a2, a3, pa0, pa1, pa2, pa3, d1, d2, d3, sh1, sh2;
+  double v_dc;
+} Plant;
+
+/* drive_hil.emulator.plant.pmsm.make_stepper, operation for operation */
+static void pmsm_step(const Plant *p, double *x, const double *u) {
+  double i_d = x[0], i_q = x[1], w = x[2], th = x[3];
+  double ua = u[0], ub = u[1], tl = u[2];
+  const double n_p = p->n_p, r_s = p->r_s, l_d = p->l_d, l_q = p->l_q, psi = p->psi;
+  const double b = p->b, ild = p->ild, ilq = p->ilq, ij = p->ij, kt = p->kt, dl = p->dl;
+  const double h = p->h, h2 = p->h2, h6 = p->h6;
+  for (int it = 0; it < p->substeps; it++) {
+    double te, c, s, we, a1, b1, c1, d1, x1, y1, w1, t1, a2, b2, c2, d2, x2, y2, w2, t2;
+    double a3, b3, c3, d3, x3, y3, w3, t3, a4, b4, c4;
+    te = n_p * th; c = cos(te); s = sin(te); we = n_p * w;
+    a1 = (ua * c + ub * s - r_s * i_d + we * l_q * i_q) * ild;
+    b1 = (ub * c - ua * s - r_s * i_q - we * (l_d * i_d + psi)) * ilq;
+    c1 = (kt * (psi + dl * i_d) * i_q - tl - b * w) * ij;
+    d1 = w;
+    x1 = i_d + h2 * a1; y1 = i_q + h2 * b1; w1 = w + h2 * c1; t1 = th + h2 * d1;
+    te = n_p * t1; c = cos(te); s = sin(te); we = n_p * w1;
+    a2 = (ua * c + ub * s - r_s * x1 + we * l_q * y1) * ild;
+    b2 = (ub * c - ua * s - r_s * y1 - we * (l_d * x1 + psi)) * ilq;
+    c2 = (kt * (psi + dl * x1) * y1 - tl - b * w1) * ij;
+    d2 = w1;
+    x2 = i_d + h2 * a2; y2 = i_q + h2 * b2; w2 = w + h2 * c2; t2 = th + h2 * d2;
+    te = n_p * t2; c = cos(te); s = sin(te); we = n_p * w2;
+    a3 = (ua * c + ub * s - r_s * x2 + we * l_q * y2) * ild;
+    b3 = (ub * c - ua * s - r_s * y2 - we * (l_d * x2 + psi)) * ilq;
+    c3 = (kt * (psi + dl * x2) * y2 - tl - b * w2) * ij;
+    d3 = w2;
+    x3 = i_d + h * a3; y3 = i_q + h * b3; w3 = w + h * c3; t3 = th + h * d3;
+    te = n_p * t3; c = cos(te); s = sin(te); we = n_p * w3;
+    a4 = (ua * c + ub * s - r_s * x3 + we * l_q * y3) * ild;
+    b4 = (ub * c - ua * s - r_s * y3 - we * (l_d * x3 + psi)) * ilq;
+    c4 = (kt * (psi + dl * x3) * y3 - tl - b * w3) * ij;
+    (void)t3;
+    i_d += h6 * (a1 + 2.0 * (a2 + a3) + a4);
+    i_q += h6 * (b1 + 2.0 * (b2 + b3) + b4);
+    w += h6 * (c1 + 2.0 * (c2 + c3) + c4);
+    th += h6 * (d1 + 2.0 * (d2 + d3) + w3);
+  }
+  x[0] = i_d; x[1] = i_q; x[2] = w; x[3] = th;
+}
+
+/* the SRM's derivative with the diodes (drive_hil.emulator.plant.srm.make_stepper's f) */
+static void srm_f(const Plant *p, double i1, double i2, double i3, double w, double th,
+                  const double *u, double *out) {
+  const double ik_[3] = {i1, i2, i3}, sh_[3] = {0.0, p->sh1, p->sh2};
+  double te = 0.0;
+  for (int k = 0; k < 3; k++) {
+    double ik = ik_[k], uk = u[k];
+    double t1 = p->n_r * th - sh_[k];
+    double c1 = cos(t1), s1 = sin(t1);
+    double c2 = c1 * c1 - s1 * s1, s2 = 2.0 * s1 * c1;
+    double c3 = c2 * c1 - s2 * s1, s3 = s2 * c1 + c2 * s1;
+    double lj = p->pa0 - p->pa1 * c1 - p->pa2 * c2 - p->pa3 * c3;
+    double dl = p->d1 * s1 + p->d2 * s2 + p->d3 * s3;
+    if (ik > 0.0) {
+      out[k] = (uk - p->r * ik - dl * w * ik) / lj;
+      te += 0.5 * ik * ik * dl;
+    } else {
+      double d = uk / lj;
+      out[k] = d > 0.0 ? d : 0.0;
+    }
+  }
+  out[3] = (te - p->b * w - u[3]) * p->ij;
+}
+
+static void srm_step(const Plant *p, double *x, const double *u) {
+  double i1 = x[0], i2 = x[1], i3 = x[2], w = x[3], th = x[4];
+  const double h = p->h, h2 = p->h2, h6 = p->h6;
+  double k1[4], k2[4], k3[4], k4[4];
+  for (int it = 0; it < p->substeps; it++) {
+    srm_f(p, i1, i2, i3, w, th, u, k1);
+    srm_f(p, i1 + h2 * k1[0], i2 + h2 * k1[1], i3 + h2 * k1[2], w + h2 * k1[3], th + h2 * w, u,
+          k2);
+    double w2 = w + h2 * k1[3];
+    srm_f(p, i1 + h2 * k2[0], i2 + h2 * k2[1], i3 + h2 * k2[2], w + h2 * k2[3], th + h2 * w2,
+          u, k3);
+    double w3 = w + h2 * k2[3];
+    srm_f(p, i1 + h * k3[0], i2 + h * k3[1], i3 + h * k3[2], w + h * k3[3], th + h * w3, u,
+          k4);
+    double w4 = w + h * k3[3];
+    i1 += h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]);
+    i2 += h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]);
+    i3 += h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]);
+    th += h6 * (w + 2.0 * (w2 + w3) + w4);
+    w += h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3]);
+    i1 = i1 > 0.0 ? i1 : 0.0;
+    i2 = i2 > 0.0 ? i2 : 0.0;
+    i3 = i3 > 0.0 ? i3 : 0.0;
+  }
+  x[0] = i1; x[1] = i2; x[2] = i3; x[3] = w; x[4] = th;
+}
+
+static const double SQRT3 = 1.7320508075688772;
+
+/* phase currents of the state (PMSM: dq_to_abc at the electrical angle) */
+static void plant_currents(const Plant *p, const double *x, double *i) {
+  if (p->motor == MOTOR_PMSM) {
+    double th = p->n_p * x[3];
+    double c = cos(th), s = sin(th);
+    double alpha = x[0] * c - x[1] * s, beta = x[0] * s + x[1] * c;
+    double hb = 0.5 * SQRT3 * beta;
+    i[0] = alpha;
+    i[1] = -0.5 * alpha + hb;
+    i[2] = -0.5 * alpha - hb;
+  } else {
+    i[0] = x[0]; i[1] = x[1]; i[2] = x[2];
+  }
+}
+
+static inline double plant_angle(const Plant *p, const double *x) {
+  return p->motor == MOTOR_PMSM ? x[3] : x[4];
+}
+static inline double plant_speed(const Plant *p, const double *x) {
+  return p->motor == MOTOR_PMSM ? x[2] : x[3];
+}
+static inline int plant_inputs(const Plant *p) { return p->motor == MOTOR_PMSM ? 2 : 3; }
+static inline int plant_states(const Plant *p) { return p->motor == MOTOR_PMSM ? 4 : 5; }
+
+static void plant_outputs_off(const Plant *p, double *u) {
+  if (p->motor == MOTOR_PMSM) {
+    u[0] = 0.0; u[1] = 0.0;
+  } else {
+    u[0] = u[1] = u[2] = -p->v_dc;
+  }
+}
+
+/* the inverter: drive_hil.emulator.inverter.limit_star_voltage (PMSM) and the SRM's clip */
+static int plant_command(const Plant *p, double ua, double ub, double uc, double *u) {
+  if (p->motor == MOTOR_PMSM) {
+    double alpha = (2.0 * ua - ub - uc) / 3.0, beta = (ub - uc) * (1.0 / SQRT3);
+    double mag = sqrt(alpha * alpha + beta * beta);
+    double vmax = p->v_dc / SQRT3;
+    if (mag > vmax) {
+      double k = vmax / mag;
+      u[0] = alpha * k; u[1] = beta * k;
+      return 1;
+    }
+    u[0] = alpha; u[1] = beta;
+    return 0;
+  }
+  double v = p->v_dc, in[3] = {ua, ub, uc};
+  int sat = 0;
+  for (int k = 0; k < 3; k++) {
+    double c = in[k] > v ? v : in[k] < -v ? -v : in[k];
+    sat |= c != in[k];
+    u[k] = c;
+  }
+  return sat;
+}
+
+/* one trace row (the adapters' trace_row); returns its width */
+static int plant_row(const Plant *p, double t, const double *x, const double *u, double tl,
+                     double *row) {
+  if (p->motor == MOTOR_PMSM) {
+    double th = p->n_p * x[3];
+    double c = cos(th), s = sin(th);
+    row[0] = t; row[1] = x[0]; row[2] = x[1]; row[3] = x[2]; row[4] = x[3];
+    row[5] = 1.5 * p->n_p * (p->psi * x[1] + (p->l_d - p->l_q) * x[0] * x[1]);
+    row[6] = tl;
+    row[7] = u[0] * c + u[1] * s;
+    row[8] = -u[0] * s + u[1] * c;
+    return 9;
+  }
+  double te = 0.0;
+  for (int k = 0; k < 3; k++) {
+    double thj = p->n_r * x[4] - k * p->sh1;
+    double dl = p->n_r * p->psi_s * (p->a1 * sin(thj) + 2 * p->a2 * sin(2 * thj) +
+                                     3 * p->a3 * sin(3 * thj));
+    te += 0.5 * (x[k] * x[k]) * dl;
+  }
+  row[0] = t;
+  for (int k = 0; k < 5; k++) row[1 + k] = x[k];
+  row[6] = te; row[7] = tl;
+  row[8] = u[0]; row[9] = u[1]; row[10] = u[2];
+  return 11;
+}
+
+/* ------------------------------------------------------------------ load profiles */
+enum { LOAD_NONE = 0, LOAD_CONSTANT, LOAD_STEP, LOAD_RANDOM };
+typedef struct {
+  int kind;
+  double torque, start, end, hold;
+  double *table;
+  Py_ssize_t n_table;
+} Load;
+
+/* drive_hil.emulator.load.LoadProfile.__call__ */
+static double load_at(const Load *l, double t) {
+  if (l->kind == LOAD_NONE || t >= l->end) return 0.0;
+  if (l->kind == LOAD_CONSTANT) return l->torque;
+  if (t < l->start) return 0.0;
+  if (l->kind == LOAD_STEP) return l->torque;
+  Py_ssize_t i = (Py_ssize_t)((t - l->start) / l->hold);
+  if (i > l->n_table - 1) i = l->n_table - 1;
+  return l->table[i];
+}
+
+/* ------------------------------------------------------------------ the engine object */
+typedef struct {
+  PyObject_HEAD
+  /* transport */
+  int fd, udp, fd_frames;
+  struct sockaddr_in dest;
+  uint8_t head[64], id_key[64], flags_std[128], data_key[64], tail_classic[96], tail_fd[96];
+  int n_head, n_id_key, n_flags_std, n_data_key, n_tail_classic, n_tail_fd;
+  uint32_t *filter_ids;
+  int n_filter;
+  /* own datagrams sent, for the loopback echo: hashes and send times in send order */
+  uint64_t echo_hash[ECHO_CAP];
+  long long echo_ns[ECHO_CAP];
+  long long echo_head, echo_tail;
+  long long own_echoes, bad_datagrams, tx;
+  /* messages and the signal indices the loop writes and reads, by DBC name */
+  Msg cmd, enc, cur;
+  int ci_counter, ci_answers, ci_va, ci_vb, ci_vc, ci_enable;
+  int ei_seq, ei_angle, ei_speed, ei_status, ei_ia, ei_ib, ei_ic, ei_vdc, ei_time;
+  int ui_seq, ui_ia, ui_ib, ui_ic;
+  int enc_counter, cur_counter;
+  uint32_t own_ids[8];
+  int n_own;
+  int foreign_mask;
+  double angle_res, sample_time_max, v_dc_wire;
+  int encoder_counts, seq_modulo, seq_low_mask, status_saturated;
+  double speed_lo, speed_hi, cur_lo, cur_hi;
+  /* plant and run */
+  Plant plant;
+  Load load;
+  double x[5], u[3];
+  long long n, period_ns, spin_ns, t0, due, k;
+  int status_every, watchdog, reset_after, phase;
+  double i_max, w_max;
+  /* command selection */
+  long long newest, applied, no_new;
+  int have_newest;
+  double newest_cmd[MAX_SIGS];
+  long long *sent; /* publication time of each sample, by seq; 0: not published */
+  long long wall_to_clock, late_publication_ns;
+  int safe, reset_pending;
+  double sim_time, last_cmd_t;
+  /* counters */
+  long long used, late, disabled, saturated, misses, emulator_misses, commands_lost;
+  long long tick_misses, overrun_periods, overrun_events, worst_overrun_ns, rx_total;
+  long long reasons[R_COUNT];
+  long long first_reject_ns[R_COUNT];
+  long long heard_ns;
+  int safe_why;
+  double safe_value;
+  E2ERx e2e;
+  Dur latency, lateness;
+  /* CycleMonitor of the commands */
+  double mon_cycle, mon_lo, mon_hi, mon_timeout, mon_last;
+  int mon_have, mon_abs_min_set, mon_abs_max_set;
+  double mon_abs_min, mon_abs_max;
+  long long mon_count, mon_early, mon_late, mon_timeouts, mon_no_new;
+  /* records, in the spools' formats */
+  uint8_t *frames;
+  Py_ssize_t frames_cap, n_frames;
+  double *rows;
+  Py_ssize_t rows_cap, n_rows;
+  int row_width;
+  /* the frame handed to Python (EV_FRAME / EV_RAW) */
+  uint8_t pending[4096];
+  int n_pending, pending_flags;
+  uint32_t pending_id;
+  double pending_ts;
+} Engine;
+
+static uint64_t fnv1a(const uint8_t *d, size_t n) {
+  uint64_t h = 1469598103934665603ULL;
+  for (size_t i = 0; i < n; i++) {
+    h ^= d[i];
+    h *= 1099511628211ULL;
+  }
+  return h;
+}
+
+static void echo_expire(Engine *e, long long now) {
+  while (e->echo_head < e->echo_tail &&
+         (e->echo_tail - e->echo_head >= ECHO_CAP ||
+          now - e->echo_ns[e->echo_head & (ECHO_CAP - 1)] > ECHO_WINDOW_NS))
+    e->echo_head++;
+}
+
+/* The kernel loops every datagram back to its sender, in send order: an own datagram is one
+ * byte-equal to one sent within the window (by time, not by count). */
+static int echo_take(Engine *e, const uint8_t *d, size_t n) {
+  uint64_t h = fnv1a(d, n);
+  for (long long i = e->echo_head; i < e->echo_tail; i++) {
+    if (e->echo_hash[i & (ECHO_CAP - 1)] == h) {
+      e->echo_head = i + 1; /* older ones were lost on the way back: forget them */
+      return 1;
+    }
+  }
+  return 0;
+}
+
+static void record_frame(Engine *e, double ts, uint32_t id, const uint8_t *data, int n,
+                         int rx, int fd) {
+  if (e->n_frames >= e->frames_cap) return; /* cannot happen: the loop flushes at half */
+  uint8_t *r = e->frames + e->n_frames * SPOOL_FRAME;
+  memcpy(r, &ts, 8);
+  memcpy(r + 8, &id, 4);
+  r[12] = (uint8_t)n;
+  r[13] = (uint8_t)((rx ? 1 : 0) | (fd ? 2 : 0));
+  memset(r + 14, 0, 64);
+  memcpy(r + 14, data, (size_t)n);
+  e->n_frames++;
+}
+
+static int put_msgpack_uint(uint8_t *b, unsigned v) {
+  if (v < 128) { b[0] = (uint8_t)v; return 1; }
+  if (v < 256) { b[0] = 0xCC; b[1] = (uint8_t)v; return 2; }
+  b[0] = 0xCD; b[1] = (uint8_t)(v >> 8); b[2] = (uint8_t)v; return 3;
+}
+
+/* One frame onto the bus, recorded as sent. 0, or -1 with errno. */
+static int engine_emit(Engine *e, uint32_t id, const uint8_t *data, int n, int record) {
+  double ts = wall_s();
+  int fd = e->fd_frames && n > 8;
+  ssize_t r;
+  if (e->udp) {
+    uint8_t buf[512];
+    int p = 0;
+    memcpy(buf, e->head, (size_t)e->n_head); p += e->n_head;
+    uint64_t bits;
+    memcpy(&bits, &ts, 8);
+    for (int i = 7; i >= 0; i--) buf[p++] = (uint8_t)(bits >> (8 * i));
+    memcpy(buf + p, e->id_key, (size_t)e->n_id_key); p += e->n_id_key;
+    p += put_msgpack_uint(buf + p, id);
+    memcpy(buf + p, e->flags_std, (size_t)e->n_flags_std); p += e->n_flags_std;
+    p += put_msgpack_uint(buf + p, (unsigned)n);
+    memcpy(buf + p, e->data_key, (size_t)e->n_data_key); p += e->n_data_key;
+    buf[p++] = (uint8_t)n;
+    memcpy(buf + p, data, (size_t)n); p += n;
+    if (fd) { memcpy(buf + p, e->tail_fd, (size_t)e->n_tail_fd); p += e->n_tail_fd; }
+    else { memcpy(buf + p, e->tail_classic, (size_t)e->n_tail_classic); p += e->n_tail_classic; }
+    long long now = mono_ns();
+    echo_expire(e, now);
+    e->echo_hash[e->echo_tail & (ECHO_CAP - 1)] = fnv1a(buf, (size_t)p);
+    e->echo_ns[e->echo_tail & (ECHO_CAP - 1)] = now;
+    e->echo_tail++;
+    do {
+      r = sendto(e->fd, buf, (size_t)p, 0, (struct sockaddr *)&e->dest, sizeof e->dest);
+    } while (r < 0 && errno == EINTR);
+  } else {
+    uint8_t buf[72];
+    size_t len;
+    memset(buf, 0, sizeof buf);
+    memcpy(buf, &id, 4);
+    buf[4] = (uint8_t)n;
+    if (n > 8) { buf[5] = CANFD_BRS; memcpy(buf + 8, data, (size_t)n); len = 72; }
+    else { memcpy(buf + 8, data, (size_t)n); len = 16; }
+    long long give_up = mono_ns() + 50000000LL;
+    for (;;) {
+      r = write(e->fd, buf, len);
+      if (r >= 0 || (errno != EINTR && errno != EAGAIN && errno != ENOBUFS)) break;
+      if (errno != EINTR && mono_ns() > give_up) break; /* the transmit queue stays full */
+      if (errno != EINTR) {
+        struct timespec w = {0, 100000};
+        nanosleep(&w, NULL);
+      }
+    }
+  }
+  if (r < 0) return -1;
+  if (record) { /* the loop's own frames; Python counts and records what it sends */
+    record_frame(e, ts, id, data, n, 0, fd);
+    e->tx++;
+  }
+  return 0;
+}
+
+/* ------------------------------------------------------------------ receiving */
+/* the python-can datagram as python-can writes it; 0 when it is laid out otherwise */
+static int parse_datagram(Engine *e, const uint8_t *d, int n, uint32_t *id, const uint8_t **data,
+                          int *len, int *flags) {
+  int p = e->n_head + 8;
+  if (n < p + e->n_id_key + 1 || memcmp(d, e->head, (size_t)e->n_head) != 0 ||
+      memcmp(d + p, e->id_key, (size_t)e->n_id_key) != 0)
+    return 0;
+  p += e->n_id_key;
+  uint32_t cid;
+  uint8_t b = d[p];
+  if (b < 0x80) { cid = b; p += 1; }
+  else if (b == 0xCD && p + 2 < n) { cid = ((uint32_t)d[p + 1] << 8) | d[p + 2]; p += 3; }
+  else if (b == 0xCC && p + 1 < n) { cid = d[p + 1]; p += 2; }
+  else return 0;
+  if (cid > 0x7FF || p + e->n_flags_std + 1 + e->n_data_key + 1 > n ||
+      memcmp(d + p, e->flags_std, (size_t)e->n_flags_std) != 0)
+    return 0;
+  p += e->n_flags_std;
+  int dlc = d[p++];
+  if (memcmp(d + p, e->data_key, (size_t)e->n_data_key) != 0) return 0;
+  p += e->n_data_key;
+  int m = d[p++];
+  if (dlc != m || p + m > n) return 0;
+  const uint8_t *payload = d + p;
+  p += m;
+  int rest = n - p;
+  if (rest == e->n_tail_classic && memcmp(d + p, e->tail_classic, (size_t)rest) == 0 && m <= 8)
+    *flags = 0;
+  else if (rest == e->n_tail_fd && memcmp(d + p, e->tail_fd, (size_t)rest) == 0 && m <= 64)
+    *flags = FLAG_FD;
+  else
+    return 0;
+  *id = cid;
+  *data = payload;
+  *len = m;
+  return 1;
+}
+
+/* Wait up to `timeout_ns` (<= 0: only what is waiting) for a datagram or CAN frame. Returns
+ * its length, 0 when none came, -2 for a signal (Python's handler must run), -1 error. */
+static int wait_readable(Engine *e, long long until_ns) {
+  for (;;) {
+    long long now = mono_ns();
+    long long rem = until_ns - now;
+    if (rem <= 0) return 0;
+    fd_set rd;
+    FD_ZERO(&rd);
+    FD_SET(e->fd, &rd);
+    struct timeval tv = {(time_t)(rem / 1000000000LL), (suseconds_t)((rem % 1000000000LL) / 1000)};
+    if (tv.tv_sec == 0 && tv.tv_usec == 0) tv.tv_usec = 1;
+    int r = select(e->fd + 1, &rd, NULL, NULL, &tv);
+    if (r > 0) return 1;
+    if (r == 0) continue; /* select rounds: the loop looks at the clock */
+    if (errno == EINTR) return -2;
+    return -1;
+  }
+}
+
+static int receive_one(Engine *e, uint8_t *buf, int cap, double *ts) {
+  struct iovec iov = {buf, (size_t)cap};
+  char anc[64];
+  struct msghdr mh;
+  memset(&mh, 0, sizeof mh);
+  mh.msg_iov = &iov;
+  mh.msg_iovlen = 1;
+  mh.msg_control = anc;
+  mh.msg_controllen = sizeof anc;
+  ssize_t n = recvmsg(e->fd, &mh, MSG_DONTWAIT);
+  if (n < 0) {
+    if (errno == EAGAIN || errno == EWOULDBLOCK) return 0;
+    if (errno == EINTR) return -2;
+    return -1;
+  }
+  *ts = -1.0;
+  for (struct cmsghdr *c = CMSG_FIRSTHDR(&mh); c; c = CMSG_NXTHDR(&mh, c)) {
+    if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SO_TIMESTAMPNS) {
+      struct timespec t;
+      memcpy(&t, CMSG_DATA(c), sizeof t);
+      *ts = (double)(t.tv_sec + t.tv_nsec * 1e-9);
+    }
+  }
+  if (*ts < 0) *ts = wall_s();
+  return (int)n + 1; /* +1: a zero-length datagram is still one */
+}
+
+static inline long long seq_delta(long long newer, long long older, long long modulo) {
+  long long d = ((newer - older) % modulo + modulo) % modulo;
+  return d >= modulo / 2 ? d - modulo : d;
+}
+
+static void reject(Engine *e, int reason) {
+  e->reasons[reason]++;
+  if (e->first_reject_ns[reason] < 0) e->first_reject_ns[reason] = mono_ns();
+}
+
+static void monitor_frame(Engine *e, double t_s) {
+  double last = e->mon_last;
+  int had = e->mon_have;
+  e->mon_last = t_s;
+  e->mon_have = 1;
+  e->mon_count++;
+  if (!had) return;
+  double iv = t_s - last;
+  if (iv < e->mon_lo || (e->mon_abs_min_set && iv < e->mon_abs_min)) {
+    e->mon_early++;
+  } else if (iv > e->mon_hi || (e->mon_abs_max_set && iv > e->mon_abs_max)) {
+    e->mon_late++;
+    long long m = (long long)nearbyint(iv / e->mon_cycle) - 1;
+    e->mon_no_new += m > 0 ? m : 0;
+    if (iv > e->mon_timeout) e->mon_timeouts++;
+  }
+}
+
+/* A command of this axis, as the Python engine takes it in its receive loop for tick k. */
+static void take_command(Engine *e, double ts, const uint8_t *data, int n) {
+  double v[MAX_SIGS];
+  long long read_ns = mono_ns();
+  e->rx_total++;
+  e->heard_ns = read_ns;
+  record_frame(e, ts, e->cmd.frame_id, data, n, 1, 0);
+  int bad = msg_check(&e->cmd, data, n, v);
+  if (bad) {
+    if (bad - 1 == R_WRONG_CRC) e2e_check(&e->e2e, 0, 0);
+    reject(e, bad - 1);
+    return;
+  }
+  int st = e2e_check(&e->e2e, (int)v[e->ci_counter], 1);
+  if (st == E2E_REPEATED || st == E2E_WRONGSEQUENCE) {
+    reject(e, R_E2E_SEQUENCE);
+    return;
+  }
+  long long rx_ns = (long long)nearbyint(ts * 1e9) + e->wall_to_clock;
+  if (!(read_ns - 1000000000LL < rx_ns && rx_ns <= read_ns)) rx_ns = read_ns;
+  monitor_frame(e, (double)rx_ns * 1e-9);
+  long long k = e->k, mod = e->seq_modulo;
+  long long d = seq_delta((long long)v[e->ci_answers], (k - 1) % mod, mod);
+  if (d > 0) {
+    reject(e, R_FUTURE);
+    return;
+  }
+  long long answered = k - 1 + d;
+  if (answered < 0) {
+    reject(e, R_STALE);
+    return;
+  }
+  long long sent_ns = e->sent[answered % mod];
+  int fresh = answered > e->newest || !e->have_newest;
+  /* the latency of the first answer to a published sample only: a repeated answer, or one
+   * to a sample the rig never published, has no send time to count from */
+  if (sent_ns > 0 && fresh) {
+    dur_add(&e->latency, rx_ns - sent_ns > 0 ? rx_ns - sent_ns : 0);
+    long long published_late = sent_ns - (e->t0 + answered * e->period_ns);
+    long long due_ns = e->t0 + (answered + 1) * e->period_ns +
+                       (published_late > e->late_publication_ns ? published_late : 0);
+    if (rx_ns > due_ns) e->late++;
+  }
+  if (fresh) {
+    e->newest = answered;
+    memcpy(e->newest_cmd, v, sizeof v);
+    e->have_newest = 1;
+  } else {
+    reject(e, R_STALE);
+  }
+}
+
+static int is_own_id(Engine *e, uint32_t id) {
+  for (int i = 0; i < e->n_own; i++)
+    if (e->own_ids[i] == id) return 1;
+  return 0;
+}
+
+static int passes_filter(Engine *e, uint32_t id, int flags) {
+  if (!e->filter_ids) return 1;
+  if (flags & FLAG_EXTENDED) return 0;
+  for (int i = 0; i < e->n_filter; i++)
+    if (e->filter_ids[i] == id) return 1;
+  return 0;
+}
+
+/* Receive until `until_ns`: commands are taken here; any other frame is handed to Python
+ * (returns EV_FRAME or EV_RAW). -1: nothing for Python; -2: a signal; -3: an error. */
+static int drain(Engine *e, long long until_ns) {
+  uint8_t buf[4096];
+  for (;;) {
+    double ts;
+    int got = receive_one(e, buf, sizeof buf, &ts);
+    if (got == -2) return -2;
+    if (got < 0) return -3;
+    if (got == 0) {
+      int w = wait_readable(e, until_ns);
+      if (w == 0) return -1;
+      if (w == -2) return -2;
+      if (w < 0) return -3;
+      continue;
+    }
+    int n = got - 1;
+    uint32_t id;
+    const uint8_t *data;
+    int len, flags;
+    if (e->udp) {
+      if (echo_take(e, buf, (size_t)n)) {
+        e->own_echoes++;
+        continue;
+      }
+      if (!parse_datagram(e, buf, n, &id, &data, &len, &flags)) {
+        memcpy(e->pending, buf, (size_t)n); /* Python's msgpack decoder decides */
+        e->n_pending = n;
+        e->pending_ts = ts;
+        return EV_RAW;
+      }
+    } else {
+      if (n != 16 && n != 72) {
+        e->bad_datagrams++;
+        continue;
+      }
+      uint32_t raw_id;
+      memcpy(&raw_id, buf, 4);
+      len = buf[4];
+      if (len > (n == 72 ? 64 : 8)) len = n == 72 ? 64 : 8;
+      flags = (n == 72 ? FLAG_FD : 0) | (raw_id & CAN_EFF_FLAG ? FLAG_EXTENDED : 0) |
+              (raw_id & CAN_RTR_FLAG ? FLAG_REMOTE : 0) | (raw_id & CAN_ERR_FLAG ? FLAG_ERROR : 0);
+      id = raw_id & CAN_EFF_MASK;
+      data = buf + 8;
+    }
+    if (!passes_filter(e, id, flags)) continue;
+    if (id == e->cmd.frame_id && !(flags & e->foreign_mask)) {
+      take_command(e, ts, data, len);
+      continue;
+    }
+    if (is_own_id(e, id) && !(flags & e->foreign_mask)) {
+      /* this emulator's IDs, not its own datagram: another emulator on the axis */
+      reject(e, R_FOREIGN_SENDER);
+      continue;
+    }
+    memcpy(e->pending, data, (size_t)len);
+    e->n_pending = len;
+    e->pending_id = id;
+    e->pending_flags = flags;
+    e->pending_ts = ts;
+    return EV_FRAME;
+  }
+}
+
+/* ------------------------------------------------------------------ the tick */
+static void advance(Engine *e, long long period_index) {
+  double u[3], full[4], row[ROW_MAX];
+  double t = (double)period_index * e->plant.dt;
+  if (e->safe) plant_outputs_off(&e->plant, u);
+  else memcpy(u, e->u, sizeof u);
+  double tl = load_at(&e->load, t);
+  int w = plant_row(&e->plant, t, e->x, u, tl, row);
+  if (e->n_rows < e->rows_cap) {
+    memcpy(e->rows + e->n_rows * w, row, sizeof(double) * (size_t)w);
+    e->n_rows++;
+  }
+  int ni = plant_inputs(&e->plant);
+  for (int i = 0; i < ni; i++) full[i] = u[i];
+  full[ni] = tl;
+  if (e->plant.motor == MOTOR_PMSM) pmsm_step(&e->plant, e->x, full);
+  else srm_step(&e->plant, e->x, full);
+}
+
+static void apply_command(Engine *e, const double *cmd) {
+  e->last_cmd_t = e->sim_time;
+  e->used++;
+  if (!cmd[e->ci_enable]) {
+    e->disabled++;
+    plant_outputs_off(&e->plant, e->u);
+    return;
+  }
+  e->saturated += plant_command(&e->plant, cmd[e->ci_va], cmd[e->ci_vb], cmd[e->ci_vc], e->u);
+}
+
+static double clampd(double v, double lo, double hi) { return v < lo ? lo : v > hi ? hi : v; }
+
+/* The sample of tick k: the encoder truncated to its count, the wire's ranges never clipped
+ * silently (EncoderStatus SATURATED). Returns -1 with errno on a send error, 1 when the wire
+ * clipped (bit 1: speed, bit 2: a current), else 0. */
+static int send_sensors(Engine *e, long long seq, double t, int *clipped) {
+  double v[MAX_SIGS], cur[3];
+  uint8_t out[MAX_PAYLOAD];
+  const Plant *p = &e->plant;
+  double theta = plant_angle(p, e->x), omega = plant_speed(p, e->x);
+  plant_currents(p, e->x, cur);
+  double m = fmod(theta, 2.0 * M_PI);
+  if (m) {
+    if (m < 0) m += 2.0 * M_PI;
+  } else {
+    m = copysign(0.0, 2.0 * M_PI);
+  }
+  long long counts = ((long long)(m / e->angle_res)) % e->encoder_counts;
+  double speed = clampd(omega, e->speed_lo, e->speed_hi);
+  double ca = clampd(cur[0], e->cur_lo, e->cur_hi), cb = clampd(cur[1], e->cur_lo, e->cur_hi);
+  double cc = clampd(cur[2], e->cur_lo, e->cur_hi);
+  int status = 0;
+  *clipped = 0;
+  if (speed != omega) *clipped |= 1;
+  if (ca != cur[0] || cb != cur[1] || cc != cur[2]) *clipped |= 2;
+  if (*clipped) status = e->status_saturated;
+  memset(v, 0, sizeof v);
+  v[e->ei_seq] = (double)seq;
+  v[e->ei_angle] = (double)counts * e->angle_res;
+  v[e->ei_speed] = speed;
+  v[e->ei_status] = (double)status;
+  if (e->fd_frames) {
+    v[e->ei_ia] = ca; v[e->ei_ib] = cb; v[e->ei_ic] = cc;
+    v[e->ei_vdc] = e->v_dc_wire;
+    v[e->ei_time] = t < e->sample_time_max ? t : e->sample_time_max;
+    if (msg_pack(&e->enc, e->enc_counter, v, out) < 0) { errno = ERANGE; return -1; }
+    e->enc_counter = (e->enc_counter + 1) % E2E_MODULO;
+    return engine_emit(e, e->enc.frame_id, out, e->enc.length, 1);
+  }
+  if (msg_pack(&e->enc, e->enc_counter, v, out) < 0) { errno = ERANGE; return -1; }
+  e->enc_counter = (e->enc_counter + 1) % E2E_MODULO;
+  if (engine_emit(e, e->enc.frame_id, out, e->enc.length, 1) < 0) return -1;
+  memset(v, 0, sizeof v);
+  v[e->ui_seq] = (double)(seq & e->seq_low_mask);
+  v[e->ui_ia] = ca; v[e->ui_ib] = cb; v[e->ui_ic] = cc;
+  if (msg_pack(&e->cur, e->cur_counter, v, out) < 0) { errno = ERANGE; return -1; }
+  e->cur_counter = (e->cur_counter + 1) % E2E_MODULO;
+  return engine_emit(e, e->cur.frame_id, out, e->cur.length, 1);
+}
+
+static int records_half_full(Engine *e) {
+  return e->n_frames * 2 >= e->frames_cap || e->n_rows * 2 >= e->rows_cap;
+}
+
+static PyObject *event(int code, PyObject *payload) {
+  if (!payload) return NULL;
+  return Py_BuildValue("(iN)", code, payload);
+}
+
+/* run(): ticks until something needs Python. Returns (event, payload). */
+static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  for (;;) {
+    switch (e->phase) {
+    case PH_START:
+      if (e->k > e->n) { e->phase = PH_FINISHED; continue; }
+      e->due += e->period_ns;
+      e->phase = PH_RECV;
+      /* fall through */
+    case PH_RECV: {
+      /* until tick k take commands as they come, and drain the bus even when this tick is
+       * late: a late emulator must not leave commands unread */
+      int r = drain(e, e->due - e->spin_ns);
+      if (r == EV_FRAME) {
+        return event(EV_FRAME, Py_BuildValue("(dIy#id)", e->pending_ts, e->pending_id,
+                                             (const char *)e->pending, (Py_ssize_t)e->n_pending,
+                                             e->pending_flags, e->sim_time));
+      }
+      if (r == EV_RAW) {
+        return event(EV_RAW, Py_BuildValue("(dy#d)", e->pending_ts, (const char *)e->pending,
+                                           (Py_ssize_t)e->n_pending, e->sim_time));
+      }
+      if (r == -2) {
+        if (PyErr_CheckSignals() < 0) return NULL;
+        continue;
+      }
+      if (r == -3) return PyErr_SetFromErrno(PyExc_OSError);
+      if (e->spin_ns)
+        while (mono_ns() < e->due) {
+        }
+      long long late = mono_ns() - e->due;
+      dur_add(&e->lateness, late > 0 ? late : 0);
+      long long k = e->k, mod = e->seq_modulo;
+      if (late > e->period_ns) {
+        /* the rig's overrun: the ticks whose deadlines passed unserved are integrated with
+         * the held command and recorded, so that simulated time stays on wall time; their
+         * samples are never published, so nothing about them is the controller's */
+        long long m = late / e->period_ns;
+        if (k + m > e->n) m = e->n - k;
+        e->tick_misses++;
+        e->overrun_events++;
+        e->overrun_periods += late / e->period_ns;
+        if (late > e->worst_overrun_ns) e->worst_overrun_ns = late;
+        for (long long j = 0; j < m; j++) {
+          e->sim_time = (double)(k - 1 + j) * e->plant.dt;
+          advance(e, k - 1 + j);
+          e->sent[(k + j) % mod] = 0;
+        }
+        k += m;
+        e->k = k;
+        e->due += m * e->period_ns;
+      }
+      e->sim_time = (double)(k - 1) * e->plant.dt;
+      advance(e, k - 1);
+      double t = (double)k * e->plant.dt;
+      e->sim_time = t;
+      if (k == e->n) {
+        e->k = k + 1;
+        e->phase = PH_FINISHED;
+        continue;
+      }
+      /* the command for k..k+1: the newest valid one (zero-order hold otherwise) */
+      long long prev_sent = e->sent[(k - 1) % mod];
+      int rig_late = prev_sent == 0 ||
+                     prev_sent > e->t0 + (k - 1) * e->period_ns + e->late_publication_ns;
+      if (e->newest != k - 1) {
+        if (rig_late) e->emulator_misses++;
+        else e->misses++;
+      }
+      if (e->have_newest && e->newest > e->applied) {
+        apply_command(e, e->newest_cmd);
+        e->applied = e->newest;
+        e->no_new = 0;
+      } else if (!rig_late) {
+        /* only a sample the rig published on time can be the controller's miss */
+        e->no_new++;
+        e->commands_lost++;
+        if (e->no_new >= e->watchdog && !e->safe) {
+          e->safe = 1;
+          e->safe_why = SAFE_WATCHDOG;
+          e->safe_value = (double)e->watchdog;
+          e->phase = PH_TRIP; /* resumes at the trip check (a no-op in the safe state) */
+          return event(EV_SAFE, Py_BuildValue("(id)", SAFE_WATCHDOG, t));
+        }
+      }
+      e->phase = PH_TRIP;
+      continue;
+    }
+    case PH_TRIP: { /* the trip, a reset, the status period */
+      double t = e->sim_time, cur[3];
+      long long k = e->k;
+      if (!e->safe) {
+        plant_currents(&e->plant, e->x, cur);
+        double ip = fabs(cur[0]);
+        if (fabs(cur[1]) > ip) ip = fabs(cur[1]);
+        if (fabs(cur[2]) > ip) ip = fabs(cur[2]);
+        double sp = fabs(plant_speed(&e->plant, e->x));
+        if (ip > e->i_max || sp > e->w_max) {
+          e->safe = 1;
+          int why = ip > e->i_max ? SAFE_OVERCURRENT : SAFE_OVERSPEED;
+          e->phase = PH_RESET;
+          return event(EV_SAFE, Py_BuildValue("(id)", why, why == SAFE_OVERCURRENT ? ip : sp));
+        }
+      }
+      e->phase = PH_RESET;
+      (void)t; (void)k;
+    }
+      /* fall through */
+    case PH_RESET:
+      if (e->reset_pending) {
+        e->reset_pending = 0;
+        if (e->safe) {
+          e->safe = 0;
+          e->no_new = -e->reset_after; /* the controller needs a moment to answer again */
+          /* never resurrect the command held when the fault came: zero voltage, and only
+           * commands newer than now */
+          plant_outputs_off(&e->plant, e->u);
+          e->applied = e->newest;
+          e->phase = PH_STATUS;
+          return event(EV_RESET, Py_BuildValue("(d)", e->sim_time));
+        }
+      }
+      e->phase = PH_STATUS;
+      /* fall through */
+    case PH_STATUS:
+      e->phase = PH_SENSORS;
+      if (e->k % e->status_every == 0) return event(EV_STATUS, Py_BuildValue("(d)", e->sim_time));
+      /* fall through */
+    case PH_SENSORS: {
+      int clipped;
+      long long k = e->k;
+      if (send_sensors(e, k % e->seq_modulo, e->sim_time, &clipped) < 0) {
+        e->phase = PH_END_OF_TICK;
+        return event(EV_SEND_ERROR, Py_BuildValue("(is)", errno, strerror(errno)));
+      }
+      e->sent[k % e->seq_modulo] = mono_ns();
+      e->phase = PH_END_OF_TICK;
+      if (clipped) return event(EV_CLIPPED, Py_BuildValue("(id)", clipped, e->sim_time));
+    }
+      /* fall through */
+    case PH_END_OF_TICK:
+      e->k++;
+      e->phase = PH_START;
+      if (records_half_full(e)) return event(EV_FLUSH, Py_BuildValue("(id)", 0, e->sim_time));
+      continue;
+    case PH_FINISHED:
+    default:
+      return event(EV_DONE, Py_BuildValue("(L)", e->k - 1));
+    }
+  }
+}
+
+/* ------------------------------------------------------------------ Python glue */
+static int get_bytes(PyObject *d, const char *key, uint8_t *out, int cap, int *n) {
+  PyObject *o = PyDict_GetItemString(d, key);
+  if (!o || !PyBytes_Check(o) || PyBytes_GET_SIZE(o) > cap) {
+    PyErr_Format(PyExc_ValueError, "engine config: %s must be bytes of at most %d", key, cap);
+    return -1;
+  }
+  memcpy(out, PyBytes_AS_STRING(o), (size_t)PyBytes_GET_SIZE(o));
+  *n = (int)PyBytes_GET_SIZE(o);
+  return 0;
+}
+
+static int get_double(PyObject *d, const char *key, double *out) {
+  PyObject *o = PyDict_GetItemString(d, key);
+  if (!o) {
+    PyErr_Format(PyExc_KeyError, "engine config lacks %s", key);
+    return -1;
+  }
+  *out = PyFloat_AsDouble(o);
+  return PyErr_Occurred() ? -1 : 0;
+}
+
+static int get_ll(PyObject *d, const char *key, long long *out) {
+  PyObject *o = PyDict_GetItemString(d, key);
+  if (!o) {
+    PyErr_Format(PyExc_KeyError, "engine config lacks %s", key);
+    return -1;
+  }
+  *out = PyLong_AsLongLong(o);
+  return PyErr_Occurred() ? -1 : 0;
+}
+
+static int get_int(PyObject *d, const char *key, int *out) {
+  long long v;
+  if (get_ll(d, key, &v) < 0) return -1;
+  *out = (int)v;
+  return 0;
+}
+
+/* (frame_id, length, counter index, crc index, ((start, length, signed, scale, offset, lo,
+ * hi), ...)) */
+static int get_msg(PyObject *d, const char *key, Msg *m) {
+  PyObject *o = PyDict_GetItemString(d, key);
+  PyObject *sigs;
+  if (!o || !PyArg_ParseTuple(o, "IiiiO", &m->frame_id, &m->length, &m->counter_idx,
+                              &m->crc_idx, &sigs)) {
+    if (!PyErr_Occurred()) PyErr_Format(PyExc_KeyError, "engine config lacks %s", key);
+    return -1;
+  }
+  if (!PyTuple_Check(sigs) || PyTuple_GET_SIZE(sigs) > MAX_SIGS || m->length > MAX_PAYLOAD) {
+    PyErr_Format(PyExc_ValueError, "engine config: %s has too many signals", key);
+    return -1;
+  }
+  m->nsig = (int)PyTuple_GET_SIZE(sigs);
+  for (int i = 0; i < m->nsig; i++) {
+    Sig *s = &m->sig[i];
+    if (!PyArg_ParseTuple(PyTuple_GET_ITEM(sigs, i), "iipdddd", &s->start, &s->length,
+                          &s->is_signed, &s->scale, &s->offset, &s->lo, &s->hi))
+      return -1;
+    s->plain = s->scale == 1.0 && s->offset == 0.0;
+    if (s->start < 0 || s->length < 1 || s->length > 63 || s->start + s->length > 8 * m->length) {
+      PyErr_Format(PyExc_ValueError, "engine config: %s signal %d does not fit", key, i);
+      return -1;
+    }
+  }
+  return 0;
+}
+
+static void Engine_dealloc(Engine *e) {
+  PyMem_Free(e->frames);
+  PyMem_Free(e->rows);
+  PyMem_Free(e->sent);
+  PyMem_Free(e->filter_ids);
+  PyMem_Free(e->load.table);
+  PyMem_Free(e->latency.counts);
+  PyMem_Free(e->lateness.counts);
+  Py_TYPE(e)->tp_free((PyObject *)e);
+}
+
+static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
+  PyObject *c;
+  if (!PyArg_ParseTuple(args, "O!", &PyDict_Type, &c)) return -1;
+  long long frames_cap, rows_cap;
+  int bins;
+  char *transport = NULL, *motor = NULL;
+  PyObject *o;
+  if (get_int(c, "fd", &e->fd) < 0) return -1;
+  o = PyDict_GetItemString(c, "transport");
+  if (!o || !(transport = (char *)PyUnicode_AsUTF8(o))) {
+    if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "engine config lacks transport");
+    return -1;
+  }
+  e->udp = strcmp(transport, "udp") == 0;
+  if (e->udp) {
+    char *group;
+    int port;
+    o = PyDict_GetItemString(c, "dest");
+    if (!o || !PyArg_ParseTuple(o, "si", &group, &port)) {
+      if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "engine config lacks dest");
+      return -1;
+    }
+    memset(&e->dest, 0, sizeof e->dest);
+    e->dest.sin_family = AF_INET;
+    e->dest.sin_port = htons((uint16_t)port);
+    e->dest.sin_addr.s_addr = inet_addr(group);
+    if (get_bytes(c, "mp_head", e->head, sizeof e->head, &e->n_head) < 0 ||
+        get_bytes(c, "mp_id", e->id_key, sizeof e->id_key, &e->n_id_key) < 0 ||
+        get_bytes(c, "mp_flags", e->flags_std, sizeof e->flags_std, &e->n_flags_std) < 0 ||
+        get_bytes(c, "mp_data", e->data_key, sizeof e->data_key, &e->n_data_key) < 0 ||
+        get_bytes(c, "mp_tail_classic", e->tail_classic, sizeof e->tail_classic,
+                  &e->n_tail_classic) < 0 ||
+        get_bytes(c, "mp_tail_fd", e->tail_fd, sizeof e->tail_fd, &e->n_tail_fd) < 0)
+      return -1;
+  }
+  o = PyDict_GetItemString(c, "filter_ids");
+  if (o && o != Py_None) {
+    PyObject *seq = PySequence_Fast(o, "filter_ids must be a sequence");
+    if (!seq) return -1;
+    e->n_filter = (int)PySequence_Fast_GET_SIZE(seq);
+    e->filter_ids = PyMem_Calloc((size_t)(e->n_filter + 1), sizeof(uint32_t));
+    for (int i = 0; i < e->n_filter; i++)
+      e->filter_ids[i] = (uint32_t)PyLong_AsUnsignedLong(PySequence_Fast_GET_ITEM(seq, i));
+    Py_DECREF(seq);
+    if (PyErr_Occurred()) return -1;
+  }
+  o = PyDict_GetItemString(c, "own_ids");
+  if (!o || !PyTuple_Check(o) || PyTuple_GET_SIZE(o) > 8) {
+    PyErr_SetString(PyExc_ValueError, "engine config: own_ids must be a tuple of at most 8");
+    return -1;
+  }
+  e->n_own = (int)PyTuple_GET_SIZE(o);
+  for (int i = 0; i < e->n_own; i++)
+    e->own_ids[i] = (uint32_t)PyLong_AsUnsignedLong(PyTuple_GET_ITEM(o, i));
+  if (get_int(c, "fd_frames", &e->fd_frames) < 0 || get_int(c, "foreign_mask", &e->foreign_mask) < 0 ||
+      get_msg(c, "command", &e->cmd) < 0 || get_msg(c, "encoder", &e->enc) < 0 ||
+      get_int(c, "ci_answers", &e->ci_answers) < 0 || get_int(c, "ci_va", &e->ci_va) < 0 ||
+      get_int(c, "ci_vb", &e->ci_vb) < 0 || get_int(c, "ci_vc", &e->ci_vc) < 0 ||
+      get_int(c, "ci_enable", &e->ci_enable) < 0 || get_int(c, "ei_seq", &e->ei_seq) < 0 ||
+      get_int(c, "ei_angle", &e->ei_angle) < 0 || get_int(c, "ei_speed", &e->ei_speed) < 0 ||
+      get_int(c, "ei_status", &e->ei_status) < 0)
+    return -1;
+  e->ci_counter = e->cmd.counter_idx;
+  if (e->fd_frames) {
+    if (get_int(c, "ei_ia", &e->ei_ia) < 0 || get_int(c, "ei_ib", &e->ei_ib) < 0 ||
+        get_int(c, "ei_ic", &e->ei_ic) < 0 || get_int(c, "ei_vdc", &e->ei_vdc) < 0 ||
+        get_int(c, "ei_time", &e->ei_time) < 0 || get_double(c, "v_dc_wire", &e->v_dc_wire) < 0 ||
+        get_double(c, "sample_time_max", &e->sample_time_max) < 0)
+      return -1;
+  } else {
+    if (get_msg(c, "currents", &e->cur) < 0 || get_int(c, "ui_seq", &e->ui_seq) < 0 ||
+        get_int(c, "ui_ia", &e->ui_ia) < 0 || get_int(c, "ui_ib", &e->ui_ib) < 0 ||
+        get_int(c, "ui_ic", &e->ui_ic) < 0)
+      return -1;
+  }
+  if (get_double(c, "angle_res", &e->angle_res) < 0 ||
+      get_int(c, "encoder_counts", &e->encoder_counts) < 0 ||
+      get_int(c, "seq_modulo", &e->seq_modulo) < 0 ||
+      get_int(c, "seq_low_mask", &e->seq_low_mask) < 0 ||
+      get_int(c, "status_saturated", &e->status_saturated) < 0 ||
+      get_double(c, "speed_lo", &e->speed_lo) < 0 || get_double(c, "speed_hi", &e->speed_hi) < 0 ||
+      get_double(c, "cur_lo", &e->cur_lo) < 0 || get_double(c, "cur_hi", &e->cur_hi) < 0 ||
+      get_int(c, "enc_counter", &e->enc_counter) < 0 ||
+      get_int(c, "cur_counter", &e->cur_counter) < 0)
+    return -1;
+  /* plant */
+  Plant *p = &e->plant;
+  o = PyDict_GetItemString(c, "motor");
+  if (!o || !(motor = (char *)PyUnicode_AsUTF8(o))) {
+    if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "engine config lacks motor");
+    return -1;
+  }
+  if (get_double(c, "dt", &p->dt) < 0 || get_int(c, "substeps", &p->substeps) < 0 ||
+      get_double(c, "v_dc", &p->v_dc) < 0)
+    return -1;
+  if (p->substeps < 1) {
+    PyErr_SetString(PyExc_ValueError, "engine config: substeps must be >= 1");
+    return -1;
+  }
+  p->h = p->dt / p->substeps;
+  p->h2 = 0.5 * p->h;
+  p->h6 = p->h / 6.0;
+  o = PyDict_GetItemString(c, "params");
+  if (!o) {
+    PyErr_SetString(PyExc_KeyError, "engine config lacks params");
+    return -1;
+  }
+  if (strcmp(motor, "pmsm") == 0) {
+    double j;
+    p->motor = MOTOR_PMSM;
+    if (!PyArg_ParseTuple(o, "ddddddd", &p->n_p, &p->r_s, &p->l_d, &p->l_q, &p->psi, &p->b, &j))
+      return -1;
+    p->ild = 1.0 / p->l_d; p->ilq = 1.0 / p->l_q; p->ij = 1.0 / j;
+    p->kt = 1.5 * p->n_p; p->dl = p->l_d - p->l_q;
+    e->row_width = 9;
+  } else if (strcmp(motor, "srm") == 0) {
+    double j, shift;
+    p->motor = MOTOR_SRM;
+    if (!PyArg_ParseTuple(o, "dddddddddd", &p->n_r, &p->r, &p->psi_s, &p->a0, &p->a1, &p->a2,
+                          &p->a3, &p->b, &j, &shift))
+      return -1;
+    p->pa0 = p->a0 * p->psi_s; p->pa1 = p->a1 * p->psi_s;
+    p->pa2 = p->a2 * p->psi_s; p->pa3 = p->a3 * p->psi_s;
+    p->d1 = p->n_r * p->pa1; p->d2 = 2.0 * p->n_r * p->pa2; p->d3 = 3.0 * p->n_r * p->pa3;
+    p->ij = 1.0 / j; p->sh1 = shift; p->sh2 = 2.0 * shift;
+    e->row_width = 11;
+  } else {
+    PyErr_Format(PyExc_ValueError, "the compiled engine has no plant %s", motor);
+    return -1;
+  }
+  /* load */
+  o = PyDict_GetItemString(c, "load");
+  PyObject *table;
+  if (!o || !PyArg_ParseTuple(o, "iddddO", &e->load.kind, &e->load.torque, &e->load.start,
+                              &e->load.end, &e->load.hold, &table)) {
+    if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "engine config lacks load");
+    return -1;
+  }
+  if (!PyBytes_Check(table)) {
+    PyErr_SetString(PyExc_TypeError, "engine config: the load table must be float64 bytes");
+    return -1;
+  }
+  e->load.n_table = PyBytes_GET_SIZE(table) / 8;
+  e->load.table = PyMem_Malloc((size_t)(e->load.n_table + 1) * sizeof(double));
+  memcpy(e->load.table, PyBytes_AS_STRING(table), (size_t)e->load.n_table * 8);
+  if (e->load.kind == LOAD_RANDOM && e->load.n_table < 1) {
+    PyErr_SetString(PyExc_ValueError, "engine config: a random load needs its table");
+    return -1;
+  }
+  /* run */
+  double mon_abs_min, mon_abs_max, rel_tol, timeout_cycles;
+  if (get_ll(c, "n", &e->n) < 0 || get_ll(c, "period_ns", &e->period_ns) < 0 ||
+      get_ll(c, "spin_ns", &e->spin_ns) < 0 || get_int(c, "status_every", &e->status_every) < 0 ||
+      get_int(c, "watchdog", &e->watchdog) < 0 || get_int(c, "reset_after", &e->reset_after) < 0 ||
+      get_double(c, "i_max", &e->i_max) < 0 || get_double(c, "w_max", &e->w_max) < 0 ||
+      get_ll(c, "frames_cap", &frames_cap) < 0 || get_ll(c, "rows_cap", &rows_cap) < 0 ||
+      get_int(c, "dur_bins", &bins) < 0 || get_double(c, "dur_inv_log_ratio",
+                                                      &e->latency.inv_log_ratio) < 0 ||
+      get_double(c, "mon_rel_tolerance", &rel_tol) < 0 ||
+      get_double(c, "mon_abs_min", &mon_abs_min) < 0 ||
+      get_double(c, "mon_abs_max", &mon_abs_max) < 0 ||
+      get_double(c, "mon_timeout_cycles", &timeout_cycles) < 0 ||
+      get_int(c, "e2e_max_delta", &e->e2e.max_delta) < 0 ||
+      get_int(c, "e2e_last", &e->e2e.last) < 0 ||
+      get_int(c, "e2e_candidate", &e->e2e.candidate) < 0)
+    return -1;
+  if (e->period_ns <= 0 || e->status_every < 1 || frames_cap < 64 || rows_cap < 16) {
+    PyErr_SetString(PyExc_ValueError, "engine config: bad period, status or buffer sizes");
+    return -1;
+  }
+  e->mon_cycle = p->dt;
+  e->mon_lo = (1.0 - rel_tol) * p->dt;
+  e->mon_hi = (1.0 + rel_tol) * p->dt;
+  e->mon_timeout = timeout_cycles * p->dt;
+  e->mon_abs_min_set = mon_abs_min >= 0;
+  e->mon_abs_min = mon_abs_min;
+  e->mon_abs_max_set = mon_abs_max >= 0;
+  e->mon_abs_max = mon_abs_max;
+  e->lateness.inv_log_ratio = e->latency.inv_log_ratio;
+  e->latency.bins = e->lateness.bins = bins;
+  e->latency.counts = PyMem_Calloc((size_t)bins, sizeof(long long));
+  e->lateness.counts = PyMem_Calloc((size_t)bins, sizeof(long long));
+  e->frames_cap = (Py_ssize_t)frames_cap;
+  e->rows_cap = (Py_ssize_t)rows_cap;
+  e->frames = PyMem_Malloc((size_t)frames_cap * SPOOL_FRAME);
+  e->rows = PyMem_Malloc((size_t)rows_cap * (size_t)e->row_width * sizeof(double));
+  e->sent = PyMem_Calloc((size_t)e->seq_modulo, sizeof(long long));
+  if (!e->frames || !e->rows || !e->sent || !e->latency.counts || !e->lateness.counts) {
+    PyErr_NoMemory();
+    return -1;
+  }
+  for (int i = 0; i < R_COUNT; i++) e->first_reject_ns[i] = -1;
+  e->late_publication_ns = e->period_ns / 2;
+  e->phase = PH_FINISHED; /* start() arms it */
+  (void)kw;
+  return 0;
+}
+
+/* start(x, u, first_command_values, t0_ns, sample0_sent_ns): arm the loop at tick 1 */
+static PyObject *Engine_start(Engine *e, PyObject *args) {
+  PyObject *x, *u, *cmd;
+  long long t0, sent0;
+  if (!PyArg_ParseTuple(args, "OOOLL", &x, &u, &cmd, &t0, &sent0)) return NULL;
+  int ns = plant_states(&e->plant), ni = plant_inputs(&e->plant);
+  if (!PyTuple_Check(x) || PyTuple_GET_SIZE(x) != ns || !PyTuple_Check(u) ||
+      PyTuple_GET_SIZE(u) != ni || !PyTuple_Check(cmd) || PyTuple_GET_SIZE(cmd) != e->cmd.nsig) {
+    PyErr_SetString(PyExc_ValueError, "start: state, input or command of the wrong size");
+    return NULL;
+  }
+  for (int i = 0; i < ns; i++) e->x[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(x, i));
+  for (int i = 0; i < ni; i++) e->u[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(u, i));
+  for (int i = 0; i < e->cmd.nsig; i++) e->newest_cmd[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(cmd, i));
+  if (PyErr_Occurred()) return NULL;
+  e->have_newest = 1;
+  e->newest = 0; /* the handshake answered sample 0 */
+  e->applied = -1; /* so that tick 1 applies it as the answer to sample 0 */
+  e->no_new = 0;
+  e->t0 = t0;
+  e->due = t0;
+  e->k = 1;
+  e->sent[0] = sent0;
+  e->wall_to_clock = mono_ns() - (long long)nearbyint(wall_s() * 1e9);
+  e->heard_ns = mono_ns();
+  e->phase = PH_START;
+  Py_RETURN_NONE;
+}
+
+static PyObject *Engine_send(Engine *e, PyObject *args) {
+  unsigned int id;
+  const char *data;
+  Py_ssize_t n;
+  if (!PyArg_ParseTuple(args, "Iy#", &id, &data, &n)) return NULL;
+  if (n > MAX_PAYLOAD) {
+    PyErr_SetString(PyExc_ValueError, "send: payload longer than 64 bytes");
+    return NULL;
+  }
+  if (engine_emit(e, id, (const uint8_t *)data, (int)n, 0) < 0)
+    return PyErr_SetFromErrno(PyExc_OSError);
+  Py_RETURN_NONE;
+}
+
+/* take_records(): (frames in the spool format, trace rows as float64 bytes, rows) */
+static PyObject *Engine_take_records(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  PyObject *r = Py_BuildValue("(y#y#n)", (const char *)e->frames,
+                              (Py_ssize_t)(e->n_frames * SPOOL_FRAME), (const char *)e->rows,
+                              (Py_ssize_t)(e->n_rows * e->row_width * (Py_ssize_t)sizeof(double)),
+                              e->n_rows);
+  if (r) e->n_frames = e->n_rows = 0;
+  return r;
+}
+
+static PyObject *dur_tuple(Dur *d) {
+  PyObject *counts = PyList_New(d->bins);
+  if (!counts) return NULL;
+  for (int i = 0; i < d->bins; i++) PyList_SET_ITEM(counts, i, PyLong_FromLongLong(d->counts[i]));
+  return Py_BuildValue("(LLN)", d->count, d->max, counts);
+}
+
+static PyObject *Engine_stats(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  PyObject *reasons = PyDict_New(), *first = PyDict_New();
+  if (!reasons || !first) return NULL;
+  for (int i = 0; i < R_COUNT; i++) {
+    PyObject *v = PyLong_FromLongLong(e->reasons[i]);
+    PyDict_SetItemString(reasons, REASON_NAMES[i], v);
+    Py_DECREF(v);
+    if (e->first_reject_ns[i] >= 0) {
+      v = PyLong_FromLongLong(e->first_reject_ns[i]);
+      PyDict_SetItemString(first, REASON_NAMES[i], v);
+      Py_DECREF(v);
+    }
+  }
+  PyObject *e2e = Py_BuildValue("(LLLLLLLii)", e->e2e.counts[0], e->e2e.counts[1],
+                                e->e2e.counts[2], e->e2e.counts[3], e->e2e.counts[4],
+                                e->e2e.counts[5], e->e2e.lost, e->e2e.last, e->e2e.candidate);
+  PyObject *mon = Py_BuildValue("{s:L,s:L,s:L,s:L,s:L}", "frames", e->mon_count, "early",
+                                e->mon_early, "late", e->mon_late, "timeouts", e->mon_timeouts,
+                                "no_new_data", e->mon_no_new);
+  return Py_BuildValue(
+      "{s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:N,s:N,s:N,s:N,s:N,"
+      "s:N,s:d,s:L,s:i,s:L}",
+      "used", e->used, "late", e->late, "disabled", e->disabled, "saturated", e->saturated,
+      "misses", e->misses, "emulator_misses", e->emulator_misses, "commands_lost",
+      e->commands_lost, "tick_misses", e->tick_misses, "overrun_periods", e->overrun_periods,
+      "overrun_events", e->overrun_events, "worst_overrun_ns", e->worst_overrun_ns, "rx_total",
+      e->rx_total, "tx", e->tx, "own_echoes", e->own_echoes, "bad_frames", e->bad_datagrams,
+      "heard_ns", e->heard_ns, "reasons", reasons, "first_reject_ns", first, "e2e", e2e,
+      "latency", dur_tuple(&e->latency), "lateness", dur_tuple(&e->lateness), "monitor", mon,
+      "last_cmd_t", e->last_cmd_t, "k", e->k, "safe", e->safe, "no_new", e->no_new);
+}
+
+static PyObject *Engine_state(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  int ns = plant_states(&e->plant), ni = plant_inputs(&e->plant);
+  PyObject *x = PyTuple_New(ns), *u = PyTuple_New(ni);
+  for (int i = 0; i < ns; i++) PyTuple_SET_ITEM(x, i, PyFloat_FromDouble(e->x[i]));
+  for (int i = 0; i < ni; i++) PyTuple_SET_ITEM(u, i, PyFloat_FromDouble(e->u[i]));
+  return Py_BuildValue("(NNd)", x, u, e->sim_time);
+}
+
+/* feed(ts, data): a command that Python's decoder took from a datagram laid out otherwise */
+static PyObject *Engine_feed(Engine *e, PyObject *args) {
+  double ts;
+  const char *data;
+  Py_ssize_t n;
+  if (!PyArg_ParseTuple(args, "dy#", &ts, &data, &n)) return NULL;
+  take_command(e, ts, (const uint8_t *)data, (int)(n > MAX_PAYLOAD ? MAX_PAYLOAD : n));
+  Py_RETURN_NONE;
+}
+
+/* remember(datagram): one this node sent before the loop started, for the echo */
+static PyObject *Engine_remember(Engine *e, PyObject *args) {
+  const char *data;
+  Py_ssize_t n;
+  if (!PyArg_ParseTuple(args, "y#", &data, &n)) return NULL;
+  long long now = mono_ns();
+  echo_expire(e, now);
+  e->echo_hash[e->echo_tail & (ECHO_CAP - 1)] = fnv1a((const uint8_t *)data, (size_t)n);
+  e->echo_ns[e->echo_tail & (ECHO_CAP - 1)] = now;
+  e->echo_tail++;
+  Py_RETURN_NONE;
+}
+
+static PyObject *Engine_request_reset(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  e->reset_pending = 1;
+  Py_RETURN_NONE;
+}
+
+static PyObject *Engine_counters(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  return Py_BuildValue("(ii)", e->enc_counter, e->cur_counter);
+}
+
+/* step(x, u): one control period of the plant alone, for the tests against the Python
+ * derivatives and steppers */
+static PyObject *Engine_step(Engine *e, PyObject *args) {
+  PyObject *x, *u;
+  if (!PyArg_ParseTuple(args, "OO", &x, &u)) return NULL;
+  int ns = plant_states(&e->plant), ni = plant_inputs(&e->plant) + 1;
+  double xs[5], us[4];
+  if (!PyTuple_Check(x) || PyTuple_GET_SIZE(x) != ns || !PyTuple_Check(u) ||
+      PyTuple_GET_SIZE(u) != ni) {
+    PyErr_SetString(PyExc_ValueError, "step: state or input of the wrong size");
+    return NULL;
+  }
+  for (int i = 0; i < ns; i++) xs[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(x, i));
+  for (int i = 0; i < ni; i++) us[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(u, i));
+  if (PyErr_Occurred()) return NULL;
+  if (e->plant.motor == MOTOR_PMSM) pmsm_step(&e->plant, xs, us);
+  else srm_step(&e->plant, xs, us);
+  PyObject *out = PyTuple_New(ns);
+  for (int i = 0; i < ns; i++) PyTuple_SET_ITEM(out, i, PyFloat_FromDouble(xs[i]));
+  return out;
+}
+
+/* pack(which, counter, values) and check(which, data): the C codecs, for the tests */
+static Msg *which_msg(Engine *e, const char *which) {
+  if (strcmp(which, "command") == 0) return &e->cmd;
+  if (strcmp(which, "encoder") == 0) return &e->enc;
+  if (strcmp(which, "currents") == 0 && !e->fd_frames) return &e->cur;
+  PyErr_Format(PyExc_ValueError, "no message %s", which);
+  return NULL;
+}
+
+static PyObject *Engine_pack(Engine *e, PyObject *args) {
+  const char *which;
+  int counter;
+  PyObject *vals;
+  if (!PyArg_ParseTuple(args, "siO!", &which, &counter, &PyTuple_Type, &vals)) return NULL;
+  Msg *m = which_msg(e, which);
+  if (!m) return NULL;
+  double v[MAX_SIGS] = {0};
+  uint8_t out[MAX_PAYLOAD];
+  if (PyTuple_GET_SIZE(vals) != m->nsig) {
+    PyErr_SetString(PyExc_ValueError, "pack: one value per signal");
+    return NULL;
+  }
+  for (int i = 0; i < m->nsig; i++) v[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(vals, i));
+  if (PyErr_Occurred()) return NULL;
+  int r = msg_pack(m, counter, v, out);
+  if (r < 0) {
+    PyErr_Format(PyExc_ValueError, "signal %d outside the DBC range", -1 - r);
+    return NULL;
+  }
+  return PyBytes_FromStringAndSize((const char *)out, m->length);
+}
+
+static PyObject *Engine_check(Engine *e, PyObject *args) {
+  const char *which, *data;
+  Py_ssize_t n;
+  if (!PyArg_ParseTuple(args, "sy#", &which, &data, &n)) return NULL;
+  Msg *m = which_msg(e, which);
+  if (!m) return NULL;
+  double v[MAX_SIGS];
+  int r = msg_check(m, (const uint8_t *)data, (int)(n > 4096 ? 4096 : n), v);
+  if (r) return Py_BuildValue("(sO)", REASON_NAMES[r - 1], Py_None);
+  PyObject *t = PyTuple_New(m->nsig);
+  for (int i = 0; i < m->nsig; i++) PyTuple_SET_ITEM(t, i, PyFloat_FromDouble(v[i]));
+  return Py_BuildValue("(sN)", "ok", t);
+}
+
+static PyMethodDef Engine_methods[] = {
+    {"run", (PyCFunction)Engine_run, METH_NOARGS, "Tick until an event needs Python."},
+    {"start", (PyCFunction)Engine_start, METH_VARARGS, "Arm the loop at tick 1."},
+    {"send", (PyCFunction)Engine_send, METH_VARARGS, "Send a frame (not recorded here)."},
+    {"take_records", (PyCFunction)Engine_take_records, METH_NOARGS, "Frames and rows so far."},
+    {"stats", (PyCFunction)Engine_stats, METH_NOARGS, "The counters."},
+    {"state", (PyCFunction)Engine_state, METH_NOARGS, "(x, u, sim_time)."},
+    {"feed", (PyCFunction)Engine_feed, METH_VARARGS, "A command decoded in Python."},
+    {"remember", (PyCFunction)Engine_remember, METH_VARARGS, "A datagram sent before."},
+    {"request_reset", (PyCFunction)Engine_request_reset, METH_NOARGS, "A RESET_FAULT came."},
+    {"counters", (PyCFunction)Engine_counters, METH_NOARGS, "The sensor frames' E2E counters."},
+    {"step", (PyCFunction)Engine_step, METH_VARARGS, "One period of the plant (tests)."},
+    {"pack", (PyCFunction)Engine_pack, METH_VARARGS, "The C codec's pack (tests)."},
+    {"check", (PyCFunction)Engine_check, METH_VARARGS, "The C codec's check (tests)."},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject EngineType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "drive_hil.emulator._rtengine.Engine",
+    .tp_basicsize = sizeof(Engine),
+    .tp_dealloc = (destructor)Engine_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The compiled real-time tick engine of one emulator run.",
+    .tp_methods = Engine_methods,
+    .tp_init = (initproc)Engine_init,
+    .tp_new = PyType_GenericNew,
+};
+
+/* ------------------------------------------------------------------ floors */
+static int floor_sched(int fifo) {
+  prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0);
+  if (!fifo) return 0;
+  struct sched_param sp = {.sched_priority = 50};
+  return sched_setscheduler(0, SCHED_FIFO, &sp) == 0 ? 1 : 0;
+}
+
+static void floor_unsched(int was) {
+  if (was) {
+    struct sched_param sp = {.sched_priority = 0};
+    sched_setscheduler(0, SCHED_OTHER, &sp);
+  }
+}
+
+/* timer_floor(rate_hz, n, fifo): a bare absolute-deadline clock_nanosleep loop (cyclictest's
+ * measurement). Returns (late ticks, worst lateness ns, fifo in effect). */
+static PyObject *timer_floor(PyObject *self, PyObject *args) {
+  double rate;
+  long long n;
+  int fifo;
+  if (!PyArg_ParseTuple(args, "dLp", &rate, &n, &fifo)) return NULL;
+  if (!(rate > 0) || n < 1) {
+    PyErr_SetString(PyExc_ValueError, "timer_floor: rate and n must be positive");
+    return NULL;
+  }
+  long long period = (long long)(1e9 / rate), late_n = 0, worst = 0;
+  int on = floor_sched(fifo);
+  long long due = mono_ns();
+  for (long long i = 0; i < n; i++) {
+    struct timespec ts;
+    due += period;
+    ns_to_ts(due, &ts);
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {
+      if (PyErr_CheckSignals() < 0) { floor_unsched(on); return NULL; }
+    }
+    long long late = mono_ns() - due;
+    if (late > worst) worst = late;
+    if (late > period) late_n++;
+  }
+  floor_unsched(on);
+  return Py_BuildValue("(LLi)", late_n, worst, on);
+}
+
+static int mcast_socket(const char *group, int port) {
+  int s = socket(AF_INET, SOCK_DGRAM, 0), one = 1;
+  if (s < 0) return -1;
+  setsockopt(s, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+  struct sockaddr_in a = {.sin_family = AF_INET, .sin_port = htons((uint16_t)port),
+                          .sin_addr.s_addr = htonl(INADDR_ANY)};
+  if (bind(s, (void *)&a, sizeof a) < 0) { close(s); return -1; }
+  struct ip_mreq m;
+  m.imr_multiaddr.s_addr = inet_addr(group);
+  m.imr_interface.s_addr = htonl(INADDR_ANY);
+  if (setsockopt(s, IPPROTO_IP, IP_ADD_MEMBERSHIP, &m, sizeof m) < 0) { close(s); return -1; }
+  unsigned char ttl = 0;
+  setsockopt(s, IPPROTO_IP, IP_MULTICAST_TTL, &ttl, sizeof ttl);
+  return s;
+}
+
+/* io_floor(group, port, rate_hz, n, fifo): the emulator's I/O each tick in C (drain the
+ * answers without blocking, send two 100-byte sensor datagrams) against a forked partner
+ * that answers every second datagram (../shared/tools/rtio.c's measurement). Returns (late
+ * ticks, worst lateness ns, answers, fifo in effect). */
+static PyObject *io_floor(PyObject *self, PyObject *args) {
+  const char *group;
+  int port, fifo;
+  double rate;
+  long long n;
+  if (!PyArg_ParseTuple(args, "sidLp", &group, &port, &rate, &n, &fifo)) return NULL;
+  if (!(rate > 0) || n < 1) {
+    PyErr_SetString(PyExc_ValueError, "io_floor: rate and n must be positive");
+    return NULL;
+  }
+  struct sockaddr_in emu = {.sin_family = AF_INET, .sin_port = htons((uint16_t)port)}, ctl = emu;
+  ctl.sin_port = htons((uint16_t)(port + 1));
+  emu.sin_addr.s_addr = ctl.sin_addr.s_addr = inet_addr(group);
+  int s = mcast_socket(group, port);
+  if (s < 0) return PyErr_SetFromErrno(PyExc_OSError);
+  pid_t pid = fork();
+  if (pid < 0) { close(s); return PyErr_SetFromErrno(PyExc_OSError); }
+  char buf[256] = {0};
+  if (pid == 0) {
+    int c = mcast_socket(group, port + 1);
+    long long k = 0;
+    prctl(PR_SET_PDEATHSIG, SIGKILL);
+    struct timeval tv = {2, 0};
+    if (c >= 0) setsockopt(c, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
+    while (c >= 0 && k < 2 * n) {
+      if (recv(c, buf, sizeof buf, 0) <= 0) break;
+      if (buf[0] == 'q') break;
+      if (++k % 2 == 0) sendto(c, buf, 100, 0, (void *)&emu, sizeof emu);
+    }
+    _exit(0);
+  }
+  struct timespec w = {0, 100000000};
+  nanosleep(&w, NULL);
+  int on = floor_sched(fifo);
+  long long period = (long long)(1e9 / rate), late_n = 0, got = 0, worst = 0;
+  long long due = mono_ns();
+  for (long long i = 0; i < n; i++) {
+    while (recv(s, buf, sizeof buf, MSG_DONTWAIT) > 0) got++;
+    buf[0] = 's';
+    sendto(s, buf, 100, 0, (void *)&ctl, sizeof ctl);
+    sendto(s, buf, 100, 0, (void *)&ctl, sizeof ctl);
+    struct timespec ts;
+    due += period;
+    ns_to_ts(due, &ts);
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {
+    }
+    long long late = mono_ns() - due;
+    if (late > worst) worst = late;
+    if (late > period) late_n++;
+  }
+  floor_unsched(on);
+  buf[0] = 'q';
+  sendto(s, buf, 100, 0, (void *)&ctl, sizeof ctl);
+  waitpid(pid, NULL, 0);
+  close(s);
+  return Py_BuildValue("(LLLi)", late_n, worst, got, on);
+}
+
+static PyMethodDef module_methods[] = {
+    {"timer_floor", timer_floor, METH_VARARGS, "A bare clock_nanosleep tick loop."},
+    {"io_floor", io_floor, METH_VARARGS, "The emulator's I/O per tick in C, with a partner."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "drive_hil.emulator._rtengine",
+                                    "The compiled real-time tick engine.", -1, module_methods};
+
+PyMODINIT_FUNC PyInit__rtengine(void) {
+  crc_init();
+  if (PyType_Ready(&EngineType) < 0) return NULL;
+  PyObject *m = PyModule_Create(&module);
+  if (!m) return NULL;
+  Py_INCREF(&EngineType);
+  if (PyModule_AddObject(m, "Engine", (PyObject *)&EngineType) < 0) {
+    Py_DECREF(&EngineType);
+    Py_DECREF(m);
+    return NULL;
+  }
+  PyModule_AddIntConstant(m, "EV_DONE", EV_DONE);
+  PyModule_AddIntConstant(m, "EV_FRAME", EV_FRAME);
+  PyModule_AddIntConstant(m, "EV_RAW", EV_RAW);
+  PyModule_AddIntConstant(m, "EV_STATUS", EV_STATUS);
+  PyModule_AddIntConstant(m, "EV_SAFE", EV_SAFE);
+  PyModule_AddIntConstant(m, "EV_RESET", EV_RESET);
+  PyModule_AddIntConstant(m, "EV_FLUSH", EV_FLUSH);
+  PyModule_AddIntConstant(m, "EV_SEND_ERROR", EV_SEND_ERROR);
+  PyModule_AddIntConstant(m, "EV_CLIPPED", EV_CLIPPED);
+  PyModule_AddIntConstant(m, "SAFE_OVERCURRENT", SAFE_OVERCURRENT);
+  PyModule_AddIntConstant(m, "SAFE_OVERSPEED", SAFE_OVERSPEED);
+  PyModule_AddIntConstant(m, "SAFE_WATCHDOG", SAFE_WATCHDOG);
+  return m;
+}
