@@ -1,4 +1,5 @@
-"""The optional compiled real-time engine (drive_hil/emulator/_rtengine.c).
+"""The optional compiled parts: the real-time engine (drive_hil/emulator/_rtengine.c) and
+the frame link the controller uses (drive_hil/wire/_fastlink.c).
 
 Everything else is declared in pyproject.toml. The extension is optional: where no C compiler
 is found, ``pip install`` still succeeds and drive-hil runs its pure-Python engine (``drive-hil
@@ -8,15 +9,20 @@ so the compiled plant gives the Python plant's results to the last bit.
 
 from setuptools import Extension, setup
 
+FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=gnu11", "-Wall",
+         "-Wno-unused-parameter", "-Wno-unused-function"]
+
+
+def compiled(name: str, source: str) -> Extension:
+    # drive_hil/wire/cwire.h: the wire in C, shared by both extensions
+    return Extension(name, sources=[source], include_dirs=["drive_hil/wire"],
+                     depends=["drive_hil/wire/cwire.h"], extra_compile_args=FLAGS,
+                     libraries=["m"], optional=True)
+
+
 setup(
     ext_modules=[
-        Extension(
-            "drive_hil.emulator._rtengine",
-            sources=["drive_hil/emulator/_rtengine.c"],
-            extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=gnu11",
-                                "-Wall", "-Wno-unused-parameter"],
-            libraries=["m"],
-            optional=True,
-        )
+        compiled("drive_hil.emulator._rtengine", "drive_hil/emulator/_rtengine.c"),
+        compiled("drive_hil.wire._fastlink", "drive_hil/wire/_fastlink.c"),
     ]
 )

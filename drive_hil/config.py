@@ -79,6 +79,10 @@ class RunConfig:
     #: that wakes more than a period late is an overrun, each period it could not serve
     #: counted) before the run ends as ``rig_overrun`` (exit 3): the host, not the controller
     max_overrun_rate: float = field(default=0.001, metadata={"min": 0.0, "max": 1.0})
+    #: real time: the emulator's tick loop runs at this SCHED_FIFO priority where the host
+    #: permits it (root, CAP_SYS_NICE or an rtprio limit), else on the normal scheduler; the
+    #: report's ``sched`` says which. None: always the normal scheduler
+    rig_priority: int | None = field(default=10, metadata={"min": 1, "max": 99})
     #: real time: seconds of the host's timer floor measured at the run's rate before it
     #: starts (drive-hil doctor's measurement), reported beside the run's own late rate
     floor_s: float = field(default=0.5, metadata={"min": 0.0, "max": 60.0})

@@ -163,6 +163,10 @@ def _criterion(name: str, value: float | None, limit: float) -> dict[str, Any]:
             "passed": bool(ok)}
 
 
+def _loop_wall(emu: dict[str, Any]) -> float:
+    return float(emu.get("loop_wall_time_s") or emu.get("wall_time_s") or 0.0)
+
+
 def build_report(
     sc: Scenario,
     bus: str,
@@ -232,8 +236,9 @@ def build_report(
         "control_period_s": sc.run.control_period_s,
         "sim_time_s": emu["sim_time_s"],
         "wall_time_s": round(wall_time_s, 3),
-        "realtime_factor": round(emu["sim_time_s"] / emu["wall_time_s"], 4)
-        if emu["wall_time_s"] > 0 else None,
+        # simulated time over the loop's wall time (start-up and the floor apart)
+        "realtime_factor": round(emu["sim_time_s"] / _loop_wall(emu), 4)
+        if _loop_wall(emu) > 0 else None,
         "cycles": emu["cycles"],
         "processes": processes,
         "frames": frames,

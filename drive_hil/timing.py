@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import time
 from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Clock", "CycleMonitor", "Durations", "MonotonicClock", "histogram_us",
-           "percentiles_us"]
+__all__ = ["Clock", "CycleMonitor", "Durations", "MonotonicClock", "RigPriority",
+           "histogram_us", "percentiles_us"]
 
 
 class Clock(Protocol):
@@ -143,3 +145,36 @@ class CycleMonitor:
         return {"cycle_s": self.cycle, "frames": self.count, "violations": self.early + self.late,
                 "early": self.early, "late": self.late, "timeouts": self.timeouts,
                 "no_new_data": self.no_new_data}
+
+
+class RigPriority:
+    """The emulator's real-time loop at SCHED_FIFO ``priority`` where the host permits it
+    (cyclictest's way to a guaranteed wake-up), else on the normal scheduler: the rig asks,
+    and says in its report what it got (``sched``). Only the calling thread, only inside."""
+
+    def __init__(self, priority: int | None) -> None:
+        self.priority = priority
+        self.sched = "other"
+        self._old: tuple[int, int] | None = None
+
+    def __enter__(self) -> RigPriority:
+        if self.priority is None:
+            self.sched = "other (run.rig_priority unset)"
+            return self
+        policy = os.sched_getscheduler(0)
+        if policy == os.SCHED_FIFO:  # run.realtime_priority set it already
+            self.sched = f"fifo {os.sched_getparam(0).sched_priority}"
+            return self
+        try:
+            old = (policy, os.sched_getparam(0).sched_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            self._old = old
+            self.sched = f"fifo {self.priority}"
+        except OSError as exc:
+            self.sched = f"other (SCHED_FIFO not permitted here: {exc.strerror})"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._old is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, self._old[0], os.sched_param(self._old[1]))

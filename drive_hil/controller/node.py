@@ -27,10 +27,20 @@ import can
 
 from drive_hil.config import Scenario
 from drive_hil.controller.stages import ControlStage
+from drive_hil.engine_choice import requested
 from drive_hil.errors import Interrupted
 from drive_hil.faults import WireFaults
-from drive_hil.timing import Clock, CycleMonitor, Durations, MonotonicClock, percentiles_us
+from drive_hil.timing import (
+    Clock,
+    CycleMonitor,
+    Durations,
+    MonotonicClock,
+    RigPriority,
+    percentiles_us,
+)
 from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, accept
+from drive_hil.wire.fastlink import CompiledLink, compiled_link
+from drive_hil.wire.fastlink import available as fastlink_available
 from drive_hil.wire.frames import (
     FLAG_ERROR,
     FLAG_EXTENDED,
@@ -71,11 +81,14 @@ class ControllerResult:
     link: dict[str, int] = field(default_factory=dict)
     #: the control period the emulator announced (EmulatorTiming), None if never heard
     emulator_period_s: float | None = None
+    #: the frame path that ran: compiled (drive_hil.wire.fastlink) or python, and why
+    engine: dict[str, str] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         return {
             "exit_reason": self.exit_reason,
             "emulator_period_s": self.emulator_period_s,
+            "engine": self.engine,
             "samples": self.samples,
             "frames": {"tx": self.commands_sent, "rx": self.rx},
             "incomplete_samples": self.incomplete_samples,
@@ -153,6 +166,29 @@ class ControllerNode:
         self.last_command: tuple[int, tuple[float, float, float], int] | None = None
         self.answers_repeated = 0
         self.sent_frames = SentFrames()
+        # the frame path in C where it is built: the sensor frames arrive checked and the
+        # command is packed and sent in one call (drive_hil.wire.fastlink)
+        self.engine = {"name": "python", "requested": requested(), "reason": "asked for"}
+        self.checked: CompiledLink | None = None
+        if self.engine["requested"] != "python":
+            self._use_compiled_link()
+
+    def _use_compiled_link(self) -> None:
+        p = self.proto
+        codecs = list({c.name: c for c in (p.encoder, p.currents, p.status, p.timing,
+                                            p.command)}.values())
+        link = compiled_link(self.link, codecs)
+        if link is None:
+            self.engine["reason"] = ("the compiled frame link is not built" if not
+                                     fastlink_available() else
+                                     f"the link {type(self.link).__name__} is not a lean one")
+            return
+        self.link = self.checked = link
+        self.engine.update(name="compiled", reason="")
+        self.command_index = codecs.index(p.command)
+        ci = p.command.index
+        self._cmd_slots = (len(p.command.signal_names), ci["AnswersSeq"], ci["Voltage_a"],
+                           ci["Voltage_b"], ci["Voltage_c"], ci["OutputEnable"])
 
     # ------------------------------------------------------------------ frames out
     def _emit(self, name: str, data: bytes) -> None:
@@ -176,11 +212,19 @@ class ControllerNode:
         self.last_command = (seq, u, enable)
         (la, ha), (lb, hb), (lc, hc) = self.volt_limits
         ua, ub, uc = u
-        data = self.proto.command.pack(self._next(Protocol.COMMAND), seq,
-                                       la if ua < la else ha if ua > ha else ua,
-                                       lb if ub < lb else hb if ub > hb else ub,
-                                       lc if uc < lc else hc if uc > hc else uc, enable)
-        self._emit(Protocol.COMMAND, bytes(data))
+        ua = la if ua < la else ha if ua > ha else ua
+        ub = lb if ub < lb else hb if ub > hb else ub
+        uc = lc if uc < lc else hc if uc > hc else uc
+        counter = self._next(Protocol.COMMAND)
+        if self.checked is not None and not self.wire.active:  # packed and sent in C
+            n, i_seq, i_a, i_b, i_c, i_en = self._cmd_slots
+            values = [0.0] * n
+            values[i_seq], values[i_a], values[i_b], values[i_c] = seq, ua, ub, uc
+            values[i_en] = enable
+            self.checked.pack_send(self.command_index, counter, tuple(values))
+        else:
+            data = self.proto.command.pack(counter, seq, ua, ub, uc, enable)
+            self._emit(Protocol.COMMAND, bytes(data))
         self.sent += 1
 
     def _publish_estimates(self) -> None:
@@ -259,6 +303,17 @@ class ControllerNode:
         cpu0 = time.process_time()
         self.last_heard = time.monotonic()
         self.stage.reset()
+        if self.checked is not None:
+            self.checked.reset_checks()
+        recv = self.checked.recv_checked if self.checked is not None else link.recv
+        # drive-hil's own controller in real time runs at the rig's priority where the host
+        # permits it, so that its verdicts measure its code, not the host's other load
+        with RigPriority(sc.run.rig_priority if self.realtime else None) as rig:
+            self.engine["sched"] = rig.sched
+            self._loop(recv, silence_timeout)
+        return self._result(time.process_time() - cpu0)
+
+    def _loop(self, recv: Any, silence_timeout: float) -> None:
         gc_was = gc.isenabled()
         if self.realtime:
             gc.disable()  # no reference cycles here; no collector pauses mid-run
@@ -266,7 +321,7 @@ class ControllerNode:
             while self.exit_reason is None:
                 timeout = (self.sample_timeout if self.pending is not None
                            and self.sample_timeout else silence_timeout)
-                frame = link.recv(timeout)
+                frame = recv(timeout)
                 now = time.monotonic()
                 if frame is None:
                     self._on_quiet(now)
@@ -281,7 +336,6 @@ class ControllerNode:
         finally:
             if gc_was:
                 gc.enable()
-        return self._result(time.process_time() - cpu0)
 
     def _on_quiet(self, now: float) -> None:
         """No frame within the wait: a sample whose currents never came, a lost peer, or
@@ -304,8 +358,10 @@ class ControllerNode:
             self.safe_on_silence = True
             self.silences += 1
 
-    def _on_frame(self, frame: tuple[float, int, bytes, int], now: float) -> None:
-        ts, fid, data, flags = frame
+    def _on_frame(self, frame: tuple[Any, ...], now: float) -> None:
+        """A frame (ts, id, data, flags), or one the compiled link checked already: (ts, id,
+        data, flags, index, reason, values), index -1 for a message it does not check."""
+        ts, fid, data, flags = frame[:4]
         if fid in self.own_ids:
             if not self.sent_frames.sent(fid, data):  # else our own, looped back
                 self.rejected["foreign_sender"] += 1  # another controller on this axis
@@ -323,7 +379,10 @@ class ControllerNode:
         check, name = entry
         if self.realtime:
             self.monitors[name].frame(ts)
-        values, reason = accept(check(data), self.e2e[name])
+        if len(frame) > 4 and frame[4] >= 0:
+            values, reason = frame[6], frame[5]
+        else:
+            values, reason = accept(check(data), self.e2e[name])
         if reason is not None:
             self.rejected[reason] += 1
         if name == Protocol.STATUS:
@@ -417,6 +476,8 @@ class ControllerNode:
             self._publish_estimates()
 
     def _result(self, cpu_s: float) -> ControllerResult:
+        if self.checked is not None:
+            self.checked.merge_e2e(self.e2e)
         timing = {n: m.summary() for n, m in self.monitors.items()} if self.realtime else {}
         if self.realtime:  # a cycle without a frame is AUTOSAR's NONEWDATA, counted per message
             for n, mon in self.monitors.items():
@@ -434,5 +495,5 @@ class ControllerNode:
             estimator_resets=self.stage.estimator_resets(),
             answers_repeated=self.answers_repeated,
             link=dict(self.link.stats()) if callable(getattr(self.link, "stats", None)) else {},
-            emulator_period_s=self.emulator_period,
+            emulator_period_s=self.emulator_period, engine=dict(self.engine),
         )

@@ -17,226 +17,24 @@
  * writes it; any other layout goes to Python's decoder) and SocketCAN's can_frame and
  * canfd_frame. The message layouts come from the DBC through drive_hil.wire.protocol.Codec.
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+#include "cwire.h"
 
-#include <arpa/inet.h>
-#include <errno.h>
-#include <math.h>
+#include <pthread.h>
 #include <sched.h>
-#include <netinet/in.h>
 #include <signal.h>
-#include <stdint.h>
-#include <string.h>
 #include <sys/prctl.h>
-#include <sys/socket.h>
 #include <sys/wait.h>
-#include <time.h>
-#include <unistd.h>
 
-#define MAX_SIGS 16
-#define MAX_PAYLOAD 64
-#define SPOOL_FRAME 78 /* "<dIBB64s": timestamp, CAN ID, length, flags, payload */
 #define ROW_MAX 16
-#define FLAG_EXTENDED 1
-#define FLAG_REMOTE 2
-#define FLAG_ERROR 4
-#define FLAG_FD 8
-#define CAN_EFF_FLAG 0x80000000U
-#define CAN_RTR_FLAG 0x40000000U
-#define CAN_ERR_FLAG 0x20000000U
-#define CAN_EFF_MASK 0x1FFFFFFFU
-#define CANFD_BRS 0x01
-#define E2E_MODULO 15
-#define ECHO_CAP 65536 /* power of two */
-#define ECHO_WINDOW_NS 2000000000LL
 
 /* events returned to Python by run() */
 enum { EV_DONE = 0, EV_FRAME = 1, EV_RAW = 2, EV_STATUS = 3, EV_SAFE = 4, EV_RESET = 5,
-       EV_FLUSH = 6, EV_SEND_ERROR = 7, EV_CLIPPED = 8 };
+       EV_WRITE_ERROR = 6, EV_SEND_ERROR = 7, EV_CLIPPED = 8 };
 /* why the safe state was entered (EV_SAFE) */
 enum { SAFE_OVERCURRENT = 1, SAFE_OVERSPEED = 2, SAFE_WATCHDOG = 3 };
 /* where run() resumes inside a tick */
 enum { PH_START = 0, PH_RECV, PH_TRIP, PH_RESET, PH_STATUS, PH_SENSORS, PH_END_OF_TICK,
        PH_FINISHED };
-/* reject reasons counted here, in drive_hil.emulator.node.RxCounters' names */
-enum { R_WRONG_LENGTH = 0, R_WRONG_CRC, R_OUT_OF_RANGE, R_E2E_SEQUENCE, R_STALE, R_FUTURE,
-       R_FOREIGN_SENDER, R_COUNT };
-static const char *REASON_NAMES[R_COUNT] = {"wrong_length", "wrong_crc", "out_of_range",
-                                            "e2e_sequence", "stale_command", "future_command",
-                                            "foreign_sender"};
-enum { E2E_OK = 0, E2E_REPEATED, E2E_OKSOMELOST, E2E_WRONGSEQUENCE, E2E_WRONGCRC,
-       E2E_NONEWDATA, E2E_STATES };
-
-/* ------------------------------------------------------------------ CRC-8 SAE J1850 */
-static uint8_t CRC_TABLE[256];
-
-static void crc_init(void) {
-  for (int i = 0; i < 256; i++) {
-    uint8_t c = (uint8_t)i;
-    for (int b = 0; b < 8; b++) c = (uint8_t)((c & 0x80) ? (c << 1) ^ 0x1D : c << 1);
-    CRC_TABLE[i] = c;
-  }
-}
-
-/* AUTOSAR E2E profile 1, both data-id bytes: CRC-8 (0x1D) from 0 over the id's low byte,
- * its high byte and the payload after the CRC byte (the autosar-e2e package's result). */
-static uint8_t p01_crc(const uint8_t *data, int n, uint32_t data_id) {
-  uint8_t c = 0;
-  c = CRC_TABLE[c ^ (uint8_t)(data_id & 0xFF)];
-  c = CRC_TABLE[c ^ (uint8_t)((data_id >> 8) & 0xFF)];
-  for (int i = 1; i < n; i++) c = CRC_TABLE[c ^ data[i]];
-  return c;
-}
-
-/* ------------------------------------------------------------------ codecs from the DBC */
-typedef struct {
-  int start, length, is_signed, plain; /* plain: scale 1 and offset 0 (Python: int(v)) */
-  double scale, offset, lo, hi;
-} Sig;
-
-typedef struct {
-  uint32_t frame_id;
-  int length, nsig, counter_idx, crc_idx;
-  Sig sig[MAX_SIGS];
-} Msg;
-
-static void put_bits(uint8_t *buf, int start, int length, uint64_t raw) {
-  for (int i = 0; i < length; i++) {
-    int pos = start + i;
-    if ((raw >> i) & 1U)
-      buf[pos >> 3] |= (uint8_t)(1U << (pos & 7));
-  }
-}
-
-static uint64_t get_bits(const uint8_t *buf, int start, int length) {
-  uint64_t raw = 0;
-  for (int i = 0; i < length; i++) {
-    int pos = start + i;
-    if ((buf[pos >> 3] >> (pos & 7)) & 1U) raw |= (uint64_t)1 << i;
-  }
-  return raw;
-}
-
-/* Pack physical values (by signal index; the E2E signals' entries are ignored) with the
- * counter: the compiled Python codec's arithmetic (round half to even, as Python's round).
- * Returns -1 - (signal index) for a value outside the DBC range. */
-static int msg_pack(const Msg *m, int counter, const double *v, uint8_t *out) {
-  memset(out, 0, (size_t)m->length);
-  for (int i = 0; i < m->nsig; i++) {
-    const Sig *s = &m->sig[i];
-    uint64_t mask = s->length >= 64 ? ~(uint64_t)0 : (((uint64_t)1 << s->length) - 1);
-    if (i == m->crc_idx) continue;
-    if (i == m->counter_idx) {
-      put_bits(out, s->start, s->length, (uint64_t)counter & mask);
-      continue;
-    }
-    double x = v[i];
-    if (!(s->lo <= x && x <= s->hi)) return -1 - i;
-    int64_t r = s->plain ? (int64_t)x : (int64_t)nearbyint((x - s->offset) / s->scale);
-    put_bits(out, s->start, s->length, (uint64_t)r & mask);
-  }
-  out[0] = p01_crc(out, m->length, m->frame_id);
-  return 0;
-}
-
-/* Check and unpack: 0 and the values of every signal, or a reject reason. */
-static int msg_check(const Msg *m, const uint8_t *data, int n, double *v) {
-  if (n != m->length) return R_WRONG_LENGTH + 1;
-  if (data[0] != p01_crc(data, n, m->frame_id)) return R_WRONG_CRC + 1;
-  for (int i = 0; i < m->nsig; i++) {
-    const Sig *s = &m->sig[i];
-    uint64_t raw = get_bits(data, s->start, s->length);
-    double x;
-    if (s->is_signed) {
-      int64_t r = (int64_t)raw;
-      if (raw & ((uint64_t)1 << (s->length - 1))) r -= (int64_t)1 << s->length;
-      x = (double)r;
-    } else {
-      x = (double)raw;
-    }
-    if (!s->plain) x = x * s->scale + s->offset;
-    if (!(s->lo <= x && x <= s->hi)) return R_OUT_OF_RANGE + 1;
-    v[i] = x;
-  }
-  return 0;
-}
-
-/* ------------------------------------------------------------------ E2E receiver */
-typedef struct {
-  int last, candidate; /* -1: none */
-  long long lost;
-  long long counts[E2E_STATES];
-  int max_delta;
-} E2ERx;
-
-static int e2e_check(E2ERx *r, int counter, int crc_valid) {
-  int st;
-  if (!crc_valid || counter < 0 || counter >= E2E_MODULO) {
-    st = E2E_WRONGCRC;
-  } else if (r->last < 0) {
-    st = E2E_OK;
-    r->last = counter;
-  } else {
-    int delta = ((counter - r->last) % E2E_MODULO + E2E_MODULO) % E2E_MODULO;
-    if (delta == 0) st = E2E_REPEATED;
-    else if (delta == 1) st = E2E_OK;
-    else if (delta <= r->max_delta) {
-      st = E2E_OKSOMELOST;
-      r->lost += delta - 1;
-    } else if (r->candidate >= 0 &&
-               ((counter - r->candidate) % E2E_MODULO + E2E_MODULO) % E2E_MODULO == 1) {
-      st = E2E_OK;
-      r->lost += ((r->candidate - r->last - 1) % E2E_MODULO + E2E_MODULO) % E2E_MODULO;
-    } else {
-      st = E2E_WRONGSEQUENCE;
-    }
-    if (st == E2E_WRONGSEQUENCE) {
-      r->candidate = counter;
-    } else if (st != E2E_REPEATED) {
-      r->last = counter;
-      r->candidate = -1;
-    }
-  }
-  r->counts[st]++;
-  return st;
-}
-
-/* ------------------------------------------------------------------ durations */
-/* drive_hil.timing.Durations' bins: 1 % wide from 100 ns, counted here, merged in Python */
-#define DUR_LO 100.0
-typedef struct {
-  long long *counts;
-  int bins;
-  long long count, max;
-  double inv_log_ratio;
-} Dur;
-
-static void dur_add(Dur *d, long long ns) {
-  d->count++;
-  if (ns > d->max) d->max = ns;
-  int i = ns <= 100 ? 0 : (int)(log((double)ns * 0.01) * d->inv_log_ratio) + 1;
-  d->counts[i < d->bins ? i : d->bins - 1]++;
-}
-
-/* ------------------------------------------------------------------ clocks */
-static inline long long mono_ns(void) {
-  struct timespec t;
-  clock_gettime(CLOCK_MONOTONIC, &t);
-  return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
-}
-
-static inline double wall_s(void) {
-  struct timespec t;
-  clock_gettime(CLOCK_REALTIME, &t);
-  return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
-}
-
-static void ns_to_ts(long long ns, struct timespec *ts) {
-  ts->tv_sec = (time_t)(ns / 1000000000LL);
-  ts->tv_nsec = (long)(ns % 1000000000LL);
-}
-
 /* ------------------------------------------------------------------ plants */
 enum { MOTOR_PMSM = 0, MOTOR_SRM = 1 };
 typedef struct {
@@ -446,21 +244,24 @@ static double load_at(const Load *l, double t) {
   return l->table[i];
 }
 
+/* ------------------------------------------------------------------ records */
+/* A ring of fixed-size records from the loop (the one producer) to the writer thread (the one
+ * consumer), lock-free: each side moves only its own index. The writer streams them to the
+ * spool file as they are, so the records never wait for Python and memory stays bounded. */
+typedef struct {
+  uint8_t *buf;
+  long long cap, head, tail; /* head and tail count records; written with __atomic */
+  size_t rec;
+  int fd;
+  long long written;
+} Ring;
+
 /* ------------------------------------------------------------------ the engine object */
 typedef struct {
   PyObject_HEAD
-  /* transport */
-  int fd, udp, fd_frames;
-  struct sockaddr_in dest;
-  uint8_t head[64], id_key[64], flags_std[128], data_key[64], tail_classic[96], tail_fd[96];
-  int n_head, n_id_key, n_flags_std, n_data_key, n_tail_classic, n_tail_fd;
-  uint32_t *filter_ids;
-  int n_filter;
-  /* own datagrams sent, for the loopback echo: hashes and send times in send order */
-  uint64_t echo_hash[ECHO_CAP];
-  long long echo_ns[ECHO_CAP];
-  long long echo_head, echo_tail;
-  long long own_echoes, bad_datagrams, tx;
+  Wire w;
+  int fd_frames;
+  long long tx;
   /* messages and the signal indices the loop writes and reads, by DBC name */
   Msg cmd, enc, cur;
   int ci_counter, ci_answers, ci_va, ci_vb, ci_vc, ci_enable;
@@ -503,12 +304,17 @@ typedef struct {
   int mon_have, mon_abs_min_set, mon_abs_max_set;
   double mon_abs_min, mon_abs_max;
   long long mon_count, mon_early, mon_late, mon_timeouts, mon_no_new;
-  /* records, in the spools' formats */
-  uint8_t *frames;
-  Py_ssize_t frames_cap, n_frames;
-  double *rows;
-  Py_ssize_t rows_cap, n_rows;
-  int row_width;
+  /* records: rings streamed to the spools by the writer thread */
+  Ring frames, rows;
+  int row_width, writer_running, writer_stop, write_errno, write_which;
+  long long record_waits;
+  pthread_t writer;
+  /* EmulatorStatus and EmulatorTiming, sent from here every status period */
+  Msg status, timing;
+  int si_state, si_fault, si_time, si_missed, si_rx, state_running, state_safe, fault_none;
+  int fault, status_counter, timing_counter;
+  double timing_values[MAX_SIGS], sim_time_max, missed_max, rx_errors_max;
+  long long lost_base, rejected_base, rx_extra, missed_on_wire;
   /* the frame handed to Python (EV_FRAME / EV_RAW) */
   uint8_t pending[4096];
   int n_pending, pending_flags;
@@ -516,201 +322,87 @@ typedef struct {
   double pending_ts;
 } Engine;
 
-static uint64_t fnv1a(const uint8_t *d, size_t n) {
-  uint64_t h = 1469598103934665603ULL;
-  for (size_t i = 0; i < n; i++) {
-    h ^= d[i];
-    h *= 1099511628211ULL;
+static void ring_put(Engine *e, Ring *r, const void *rec) {
+  long long head = r->head; /* only this thread writes head */
+  while (head - __atomic_load_n(&r->tail, __ATOMIC_ACQUIRE) >= r->cap) {
+    if (__atomic_load_n(&e->write_errno, __ATOMIC_ACQUIRE) || !e->writer_running) return;
+    e->record_waits++; /* the disk is slower than the run: wait for the writer */
+    struct timespec pause = {0, 50000};
+    nanosleep(&pause, NULL);
   }
-  return h;
+  memcpy(r->buf + (size_t)(head % r->cap) * r->rec, rec, r->rec);
+  __atomic_store_n(&r->head, head + 1, __ATOMIC_RELEASE);
 }
 
-static void echo_expire(Engine *e, long long now) {
-  while (e->echo_head < e->echo_tail &&
-         (e->echo_tail - e->echo_head >= ECHO_CAP ||
-          now - e->echo_ns[e->echo_head & (ECHO_CAP - 1)] > ECHO_WINDOW_NS))
-    e->echo_head++;
-}
-
-/* The kernel loops every datagram back to its sender, in send order: an own datagram is one
- * byte-equal to one sent within the window (by time, not by count). */
-static int echo_take(Engine *e, const uint8_t *d, size_t n) {
-  uint64_t h = fnv1a(d, n);
-  for (long long i = e->echo_head; i < e->echo_tail; i++) {
-    if (e->echo_hash[i & (ECHO_CAP - 1)] == h) {
-      e->echo_head = i + 1; /* older ones were lost on the way back: forget them */
-      return 1;
+/* everything the ring holds now, to its file: 0, or -1 with the errno in *err */
+static int ring_flush(Ring *r, int *err) {
+  long long head = __atomic_load_n(&r->head, __ATOMIC_ACQUIRE), tail = r->tail;
+  while (tail < head) {
+    long long i = tail % r->cap, n = head - tail;
+    if (i + n > r->cap) n = r->cap - i;
+    const uint8_t *p = r->buf + (size_t)i * r->rec;
+    size_t len = (size_t)n * r->rec;
+    while (len) {
+      ssize_t w = write(r->fd, p, len);
+      if (w < 0) {
+        if (errno == EINTR) continue;
+        *err = errno;
+        return -1;
+      }
+      p += w;
+      len -= (size_t)w;
     }
+    tail += n;
+    r->written += n;
+    __atomic_store_n(&r->tail, tail, __ATOMIC_RELEASE);
   }
   return 0;
 }
 
+static void *writer_main(void *arg) {
+  Engine *e = arg;
+  sigset_t all;
+  sigfillset(&all);
+  pthread_sigmask(SIG_BLOCK, &all, NULL); /* signals are the loop's to take */
+  for (;;) {
+    int stop = __atomic_load_n(&e->writer_stop, __ATOMIC_ACQUIRE), err = 0;
+    if (ring_flush(&e->frames, &err) < 0 || ring_flush(&e->rows, &err) < 0) {
+      __atomic_store_n(&e->write_which, e->frames.tail < e->frames.head ? 0 : 1,
+                       __ATOMIC_RELEASE);
+      __atomic_store_n(&e->write_errno, err, __ATOMIC_RELEASE);
+      return NULL;
+    }
+    if (stop) return NULL;
+    struct timespec pause = {0, 2000000};
+    nanosleep(&pause, NULL);
+  }
+}
+
 static void record_frame(Engine *e, double ts, uint32_t id, const uint8_t *data, int n,
                          int rx, int fd) {
-  if (e->n_frames >= e->frames_cap) return; /* cannot happen: the loop flushes at half */
-  uint8_t *r = e->frames + e->n_frames * SPOOL_FRAME;
+  uint8_t r[SPOOL_FRAME];
   memcpy(r, &ts, 8);
   memcpy(r + 8, &id, 4);
   r[12] = (uint8_t)n;
   r[13] = (uint8_t)((rx ? 1 : 0) | (fd ? 2 : 0));
   memset(r + 14, 0, 64);
   memcpy(r + 14, data, (size_t)n);
-  e->n_frames++;
+  ring_put(e, &e->frames, r);
 }
 
-static int put_msgpack_uint(uint8_t *b, unsigned v) {
-  if (v < 128) { b[0] = (uint8_t)v; return 1; }
-  if (v < 256) { b[0] = 0xCC; b[1] = (uint8_t)v; return 2; }
-  b[0] = 0xCD; b[1] = (uint8_t)(v >> 8); b[2] = (uint8_t)v; return 3;
-}
-
-/* One frame onto the bus, recorded as sent. 0, or -1 with errno. */
+/* One frame onto the bus; the loop's own frames are recorded and counted here, what Python
+ * sends through send() is Python's to count and record. 0, or -1 with errno. */
 static int engine_emit(Engine *e, uint32_t id, const uint8_t *data, int n, int record) {
-  double ts = wall_s();
-  int fd = e->fd_frames && n > 8;
-  ssize_t r;
-  if (e->udp) {
-    uint8_t buf[512];
-    int p = 0;
-    memcpy(buf, e->head, (size_t)e->n_head); p += e->n_head;
-    uint64_t bits;
-    memcpy(&bits, &ts, 8);
-    for (int i = 7; i >= 0; i--) buf[p++] = (uint8_t)(bits >> (8 * i));
-    memcpy(buf + p, e->id_key, (size_t)e->n_id_key); p += e->n_id_key;
-    p += put_msgpack_uint(buf + p, id);
-    memcpy(buf + p, e->flags_std, (size_t)e->n_flags_std); p += e->n_flags_std;
-    p += put_msgpack_uint(buf + p, (unsigned)n);
-    memcpy(buf + p, e->data_key, (size_t)e->n_data_key); p += e->n_data_key;
-    buf[p++] = (uint8_t)n;
-    memcpy(buf + p, data, (size_t)n); p += n;
-    if (fd) { memcpy(buf + p, e->tail_fd, (size_t)e->n_tail_fd); p += e->n_tail_fd; }
-    else { memcpy(buf + p, e->tail_classic, (size_t)e->n_tail_classic); p += e->n_tail_classic; }
-    long long now = mono_ns();
-    echo_expire(e, now);
-    e->echo_hash[e->echo_tail & (ECHO_CAP - 1)] = fnv1a(buf, (size_t)p);
-    e->echo_ns[e->echo_tail & (ECHO_CAP - 1)] = now;
-    e->echo_tail++;
-    do {
-      r = sendto(e->fd, buf, (size_t)p, 0, (struct sockaddr *)&e->dest, sizeof e->dest);
-    } while (r < 0 && errno == EINTR);
-  } else {
-    uint8_t buf[72];
-    size_t len;
-    memset(buf, 0, sizeof buf);
-    memcpy(buf, &id, 4);
-    buf[4] = (uint8_t)n;
-    if (n > 8) { buf[5] = CANFD_BRS; memcpy(buf + 8, data, (size_t)n); len = 72; }
-    else { memcpy(buf + 8, data, (size_t)n); len = 16; }
-    long long give_up = mono_ns() + 50000000LL;
-    for (;;) {
-      r = write(e->fd, buf, len);
-      if (r >= 0 || (errno != EINTR && errno != EAGAIN && errno != ENOBUFS)) break;
-      if (errno != EINTR && mono_ns() > give_up) break; /* the transmit queue stays full */
-      if (errno != EINTR) {
-        struct timespec w = {0, 100000};
-        nanosleep(&w, NULL);
-      }
-    }
-  }
-  if (r < 0) return -1;
-  if (record) { /* the loop's own frames; Python counts and records what it sends */
-    record_frame(e, ts, id, data, n, 0, fd);
+  double ts = 0;
+  if (wire_send(&e->w, id, data, n, &ts) < 0) return -1;
+  if (record) {
+    record_frame(e, ts, id, data, n, 0, e->w.fd_frames && n > 8);
     e->tx++;
   }
   return 0;
 }
 
 /* ------------------------------------------------------------------ receiving */
-/* the python-can datagram as python-can writes it; 0 when it is laid out otherwise */
-static int parse_datagram(Engine *e, const uint8_t *d, int n, uint32_t *id, const uint8_t **data,
-                          int *len, int *flags) {
-  int p = e->n_head + 8;
-  if (n < p + e->n_id_key + 1 || memcmp(d, e->head, (size_t)e->n_head) != 0 ||
-      memcmp(d + p, e->id_key, (size_t)e->n_id_key) != 0)
-    return 0;
-  p += e->n_id_key;
-  uint32_t cid;
-  uint8_t b = d[p];
-  if (b < 0x80) { cid = b; p += 1; }
-  else if (b == 0xCD && p + 2 < n) { cid = ((uint32_t)d[p + 1] << 8) | d[p + 2]; p += 3; }
-  else if (b == 0xCC && p + 1 < n) { cid = d[p + 1]; p += 2; }
-  else return 0;
-  if (cid > 0x7FF || p + e->n_flags_std + 1 + e->n_data_key + 1 > n ||
-      memcmp(d + p, e->flags_std, (size_t)e->n_flags_std) != 0)
-    return 0;
-  p += e->n_flags_std;
-  int dlc = d[p++];
-  if (memcmp(d + p, e->data_key, (size_t)e->n_data_key) != 0) return 0;
-  p += e->n_data_key;
-  int m = d[p++];
-  if (dlc != m || p + m > n) return 0;
-  const uint8_t *payload = d + p;
-  p += m;
-  int rest = n - p;
-  if (rest == e->n_tail_classic && memcmp(d + p, e->tail_classic, (size_t)rest) == 0 && m <= 8)
-    *flags = 0;
-  else if (rest == e->n_tail_fd && memcmp(d + p, e->tail_fd, (size_t)rest) == 0 && m <= 64)
-    *flags = FLAG_FD;
-  else
-    return 0;
-  *id = cid;
-  *data = payload;
-  *len = m;
-  return 1;
-}
-
-/* Wait up to `timeout_ns` (<= 0: only what is waiting) for a datagram or CAN frame. Returns
- * its length, 0 when none came, -2 for a signal (Python's handler must run), -1 error. */
-static int wait_readable(Engine *e, long long until_ns) {
-  for (;;) {
-    long long now = mono_ns();
-    long long rem = until_ns - now;
-    if (rem <= 0) return 0;
-    fd_set rd;
-    FD_ZERO(&rd);
-    FD_SET(e->fd, &rd);
-    struct timeval tv = {(time_t)(rem / 1000000000LL), (suseconds_t)((rem % 1000000000LL) / 1000)};
-    if (tv.tv_sec == 0 && tv.tv_usec == 0) tv.tv_usec = 1;
-    int r = select(e->fd + 1, &rd, NULL, NULL, &tv);
-    if (r > 0) return 1;
-    if (r == 0) continue; /* select rounds: the loop looks at the clock */
-    if (errno == EINTR) return -2;
-    return -1;
-  }
-}
-
-static int receive_one(Engine *e, uint8_t *buf, int cap, double *ts) {
-  struct iovec iov = {buf, (size_t)cap};
-  char anc[64];
-  struct msghdr mh;
-  memset(&mh, 0, sizeof mh);
-  mh.msg_iov = &iov;
-  mh.msg_iovlen = 1;
-  mh.msg_control = anc;
-  mh.msg_controllen = sizeof anc;
-  ssize_t n = recvmsg(e->fd, &mh, MSG_DONTWAIT);
-  if (n < 0) {
-    if (errno == EAGAIN || errno == EWOULDBLOCK) return 0;
-    if (errno == EINTR) return -2;
-    return -1;
-  }
-  *ts = -1.0;
-  for (struct cmsghdr *c = CMSG_FIRSTHDR(&mh); c; c = CMSG_NXTHDR(&mh, c)) {
-    if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SO_TIMESTAMPNS) {
-      struct timespec t;
-      memcpy(&t, CMSG_DATA(c), sizeof t);
-      *ts = (double)(t.tv_sec + t.tv_nsec * 1e-9);
-    }
-  }
-  if (*ts < 0) *ts = wall_s();
-  return (int)n + 1; /* +1: a zero-length datagram is still one */
-}
-
-static inline long long seq_delta(long long newer, long long older, long long modulo) {
-  long long d = ((newer - older) % modulo + modulo) % modulo;
-  return d >= modulo / 2 ? d - modulo : d;
-}
-
 static void reject(Engine *e, int reason) {
   e->reasons[reason]++;
   if (e->first_reject_ns[reason] < 0) e->first_reject_ns[reason] = mono_ns();
@@ -792,74 +484,36 @@ static int is_own_id(Engine *e, uint32_t id) {
   return 0;
 }
 
-static int passes_filter(Engine *e, uint32_t id, int flags) {
-  if (!e->filter_ids) return 1;
-  if (flags & FLAG_EXTENDED) return 0;
-  for (int i = 0; i < e->n_filter; i++)
-    if (e->filter_ids[i] == id) return 1;
-  return 0;
-}
-
 /* Receive until `until_ns`: commands are taken here; any other frame is handed to Python
  * (returns EV_FRAME or EV_RAW). -1: nothing for Python; -2: a signal; -3: an error. */
 static int drain(Engine *e, long long until_ns) {
   uint8_t buf[4096];
+  RxFrame f = {0};
   for (;;) {
-    double ts;
-    int got = receive_one(e, buf, sizeof buf, &ts);
-    if (got == -2) return -2;
-    if (got < 0) return -3;
-    if (got == 0) {
-      int w = wait_readable(e, until_ns);
-      if (w == 0) return -1;
-      if (w == -2) return -2;
-      if (w < 0) return -3;
+    int r = wire_next(&e->w, buf, sizeof buf, until_ns, &f);
+    if (r == 0) return -1;
+    if (r == -2) return -2;
+    if (r < 0) return -3;
+    if (r == 2) { /* laid out otherwise: Python's msgpack decoder decides */
+      memcpy(e->pending, buf, (size_t)f.len);
+      e->n_pending = f.len;
+      e->pending_ts = f.ts;
+      return EV_RAW;
+    }
+    if (f.id == e->cmd.frame_id && !(f.flags & e->foreign_mask)) {
+      take_command(e, f.ts, f.data, f.len);
       continue;
     }
-    int n = got - 1;
-    uint32_t id;
-    const uint8_t *data;
-    int len, flags;
-    if (e->udp) {
-      if (echo_take(e, buf, (size_t)n)) {
-        e->own_echoes++;
-        continue;
-      }
-      if (!parse_datagram(e, buf, n, &id, &data, &len, &flags)) {
-        memcpy(e->pending, buf, (size_t)n); /* Python's msgpack decoder decides */
-        e->n_pending = n;
-        e->pending_ts = ts;
-        return EV_RAW;
-      }
-    } else {
-      if (n != 16 && n != 72) {
-        e->bad_datagrams++;
-        continue;
-      }
-      uint32_t raw_id;
-      memcpy(&raw_id, buf, 4);
-      len = buf[4];
-      if (len > (n == 72 ? 64 : 8)) len = n == 72 ? 64 : 8;
-      flags = (n == 72 ? FLAG_FD : 0) | (raw_id & CAN_EFF_FLAG ? FLAG_EXTENDED : 0) |
-              (raw_id & CAN_RTR_FLAG ? FLAG_REMOTE : 0) | (raw_id & CAN_ERR_FLAG ? FLAG_ERROR : 0);
-      id = raw_id & CAN_EFF_MASK;
-      data = buf + 8;
-    }
-    if (!passes_filter(e, id, flags)) continue;
-    if (id == e->cmd.frame_id && !(flags & e->foreign_mask)) {
-      take_command(e, ts, data, len);
-      continue;
-    }
-    if (is_own_id(e, id) && !(flags & e->foreign_mask)) {
+    if (is_own_id(e, f.id) && !(f.flags & e->foreign_mask)) {
       /* this emulator's IDs, not its own datagram: another emulator on the axis */
       reject(e, R_FOREIGN_SENDER);
       continue;
     }
-    memcpy(e->pending, data, (size_t)len);
-    e->n_pending = len;
-    e->pending_id = id;
-    e->pending_flags = flags;
-    e->pending_ts = ts;
+    memcpy(e->pending, f.data, (size_t)f.len);
+    e->n_pending = f.len;
+    e->pending_id = f.id;
+    e->pending_flags = f.flags;
+    e->pending_ts = f.ts;
     return EV_FRAME;
   }
 }
@@ -871,11 +525,8 @@ static void advance(Engine *e, long long period_index) {
   if (e->safe) plant_outputs_off(&e->plant, u);
   else memcpy(u, e->u, sizeof u);
   double tl = load_at(&e->load, t);
-  int w = plant_row(&e->plant, t, e->x, u, tl, row);
-  if (e->n_rows < e->rows_cap) {
-    memcpy(e->rows + e->n_rows * w, row, sizeof(double) * (size_t)w);
-    e->n_rows++;
-  }
+  plant_row(&e->plant, t, e->x, u, tl, row);
+  ring_put(e, &e->rows, row);
   int ni = plant_inputs(&e->plant);
   for (int i = 0; i < ni; i++) full[i] = u[i];
   full[ni] = tl;
@@ -944,8 +595,32 @@ static int send_sensors(Engine *e, long long seq, double t, int *clipped) {
   return engine_emit(e, e->cur.frame_id, out, e->cur.length, 1);
 }
 
-static int records_half_full(Engine *e) {
-  return e->n_frames * 2 >= e->frames_cap || e->n_rows * 2 >= e->rows_cap;
+/* EmulatorStatus and EmulatorTiming (drive_hil.emulator.node.EmulatorNode._send_status):
+ * the DBC's counters saturate and never count down */
+static int send_status(Engine *e, double t, int state) {
+  double v[MAX_SIGS];
+  uint8_t out[MAX_PAYLOAD];
+  long long lost = e->lost_base + e->commands_lost;
+  long long rejected = e->rejected_base + e->rx_extra + e->reasons[R_WRONG_LENGTH] +
+                       e->reasons[R_WRONG_CRC] + e->reasons[R_OUT_OF_RANGE] +
+                       e->reasons[R_E2E_SEQUENCE] + e->reasons[R_FUTURE];
+  long long missed = lost < (long long)e->missed_max ? lost : (long long)e->missed_max;
+  if (missed > e->missed_on_wire) e->missed_on_wire = missed;
+  memset(v, 0, sizeof v);
+  v[e->si_state] = (double)state;
+  v[e->si_fault] = (double)e->fault;
+  v[e->si_time] = t < e->sim_time_max ? t : e->sim_time_max;
+  v[e->si_missed] = (double)e->missed_on_wire;
+  v[e->si_rx] = (double)rejected < e->rx_errors_max ? (double)rejected : e->rx_errors_max;
+  if (msg_pack(&e->status, e->status_counter, v, out) < 0) { errno = ERANGE; return -1; }
+  e->status_counter = (e->status_counter + 1) % E2E_MODULO;
+  if (engine_emit(e, e->status.frame_id, out, e->status.length, 1) < 0) return -1;
+  if (msg_pack(&e->timing, e->timing_counter, e->timing_values, out) < 0) {
+    errno = ERANGE;
+    return -1;
+  }
+  e->timing_counter = (e->timing_counter + 1) % E2E_MODULO;
+  return engine_emit(e, e->timing.frame_id, out, e->timing.length, 1);
 }
 
 static PyObject *event(int code, PyObject *payload) {
@@ -959,6 +634,12 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
     switch (e->phase) {
     case PH_START:
       if (e->k > e->n) { e->phase = PH_FINISHED; continue; }
+      if (PyErr_CheckSignals() < 0) return NULL; /* a signal between two sleeps */
+      if (__atomic_load_n(&e->write_errno, __ATOMIC_ACQUIRE)) {
+        int err = e->write_errno;
+        return event(EV_WRITE_ERROR, Py_BuildValue("(iis)", err, e->write_which,
+                                                    strerror(err)));
+      }
       e->due += e->period_ns;
       e->phase = PH_RECV;
       /* fall through */
@@ -1071,6 +752,7 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
            * commands newer than now */
           plant_outputs_off(&e->plant, e->u);
           e->applied = e->newest;
+          e->fault = e->fault_none;
           e->phase = PH_STATUS;
           return event(EV_RESET, Py_BuildValue("(d)", e->sim_time));
         }
@@ -1079,7 +761,9 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
       /* fall through */
     case PH_STATUS:
       e->phase = PH_SENSORS;
-      if (e->k % e->status_every == 0) return event(EV_STATUS, Py_BuildValue("(d)", e->sim_time));
+      if (e->k % e->status_every == 0 &&
+          send_status(e, e->sim_time, e->safe ? e->state_safe : e->state_running) < 0)
+        return event(EV_SEND_ERROR, Py_BuildValue("(is)", errno, strerror(errno)));
       /* fall through */
     case PH_SENSORS: {
       int clipped;
@@ -1096,7 +780,6 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
     case PH_END_OF_TICK:
       e->k++;
       e->phase = PH_START;
-      if (records_half_full(e)) return event(EV_FLUSH, Py_BuildValue("(id)", 0, e->sim_time));
       continue;
     case PH_FINISHED:
     default:
@@ -1106,78 +789,15 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
 }
 
 /* ------------------------------------------------------------------ Python glue */
-static int get_bytes(PyObject *d, const char *key, uint8_t *out, int cap, int *n) {
-  PyObject *o = PyDict_GetItemString(d, key);
-  if (!o || !PyBytes_Check(o) || PyBytes_GET_SIZE(o) > cap) {
-    PyErr_Format(PyExc_ValueError, "engine config: %s must be bytes of at most %d", key, cap);
-    return -1;
-  }
-  memcpy(out, PyBytes_AS_STRING(o), (size_t)PyBytes_GET_SIZE(o));
-  *n = (int)PyBytes_GET_SIZE(o);
-  return 0;
-}
-
-static int get_double(PyObject *d, const char *key, double *out) {
-  PyObject *o = PyDict_GetItemString(d, key);
-  if (!o) {
-    PyErr_Format(PyExc_KeyError, "engine config lacks %s", key);
-    return -1;
-  }
-  *out = PyFloat_AsDouble(o);
-  return PyErr_Occurred() ? -1 : 0;
-}
-
-static int get_ll(PyObject *d, const char *key, long long *out) {
-  PyObject *o = PyDict_GetItemString(d, key);
-  if (!o) {
-    PyErr_Format(PyExc_KeyError, "engine config lacks %s", key);
-    return -1;
-  }
-  *out = PyLong_AsLongLong(o);
-  return PyErr_Occurred() ? -1 : 0;
-}
-
-static int get_int(PyObject *d, const char *key, int *out) {
-  long long v;
-  if (get_ll(d, key, &v) < 0) return -1;
-  *out = (int)v;
-  return 0;
-}
-
-/* (frame_id, length, counter index, crc index, ((start, length, signed, scale, offset, lo,
- * hi), ...)) */
-static int get_msg(PyObject *d, const char *key, Msg *m) {
-  PyObject *o = PyDict_GetItemString(d, key);
-  PyObject *sigs;
-  if (!o || !PyArg_ParseTuple(o, "IiiiO", &m->frame_id, &m->length, &m->counter_idx,
-                              &m->crc_idx, &sigs)) {
-    if (!PyErr_Occurred()) PyErr_Format(PyExc_KeyError, "engine config lacks %s", key);
-    return -1;
-  }
-  if (!PyTuple_Check(sigs) || PyTuple_GET_SIZE(sigs) > MAX_SIGS || m->length > MAX_PAYLOAD) {
-    PyErr_Format(PyExc_ValueError, "engine config: %s has too many signals", key);
-    return -1;
-  }
-  m->nsig = (int)PyTuple_GET_SIZE(sigs);
-  for (int i = 0; i < m->nsig; i++) {
-    Sig *s = &m->sig[i];
-    if (!PyArg_ParseTuple(PyTuple_GET_ITEM(sigs, i), "iipdddd", &s->start, &s->length,
-                          &s->is_signed, &s->scale, &s->offset, &s->lo, &s->hi))
-      return -1;
-    s->plain = s->scale == 1.0 && s->offset == 0.0;
-    if (s->start < 0 || s->length < 1 || s->length > 63 || s->start + s->length > 8 * m->length) {
-      PyErr_Format(PyExc_ValueError, "engine config: %s signal %d does not fit", key, i);
-      return -1;
-    }
-  }
-  return 0;
-}
-
 static void Engine_dealloc(Engine *e) {
-  PyMem_Free(e->frames);
-  PyMem_Free(e->rows);
+  if (e->writer_running) {
+    __atomic_store_n(&e->writer_stop, 1, __ATOMIC_RELEASE);
+    pthread_join(e->writer, NULL);
+  }
+  PyMem_Free(e->frames.buf);
+  PyMem_Free(e->rows.buf);
   PyMem_Free(e->sent);
-  PyMem_Free(e->filter_ids);
+  wire_free(&e->w);
   PyMem_Free(e->load.table);
   PyMem_Free(e->latency.counts);
   PyMem_Free(e->lateness.counts);
@@ -1189,47 +809,9 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
   if (!PyArg_ParseTuple(args, "O!", &PyDict_Type, &c)) return -1;
   long long frames_cap, rows_cap;
   int bins;
-  char *transport = NULL, *motor = NULL;
+  const char *motor = NULL;
   PyObject *o;
-  if (get_int(c, "fd", &e->fd) < 0) return -1;
-  o = PyDict_GetItemString(c, "transport");
-  if (!o || !(transport = (char *)PyUnicode_AsUTF8(o))) {
-    if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "engine config lacks transport");
-    return -1;
-  }
-  e->udp = strcmp(transport, "udp") == 0;
-  if (e->udp) {
-    char *group;
-    int port;
-    o = PyDict_GetItemString(c, "dest");
-    if (!o || !PyArg_ParseTuple(o, "si", &group, &port)) {
-      if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "engine config lacks dest");
-      return -1;
-    }
-    memset(&e->dest, 0, sizeof e->dest);
-    e->dest.sin_family = AF_INET;
-    e->dest.sin_port = htons((uint16_t)port);
-    e->dest.sin_addr.s_addr = inet_addr(group);
-    if (get_bytes(c, "mp_head", e->head, sizeof e->head, &e->n_head) < 0 ||
-        get_bytes(c, "mp_id", e->id_key, sizeof e->id_key, &e->n_id_key) < 0 ||
-        get_bytes(c, "mp_flags", e->flags_std, sizeof e->flags_std, &e->n_flags_std) < 0 ||
-        get_bytes(c, "mp_data", e->data_key, sizeof e->data_key, &e->n_data_key) < 0 ||
-        get_bytes(c, "mp_tail_classic", e->tail_classic, sizeof e->tail_classic,
-                  &e->n_tail_classic) < 0 ||
-        get_bytes(c, "mp_tail_fd", e->tail_fd, sizeof e->tail_fd, &e->n_tail_fd) < 0)
-      return -1;
-  }
-  o = PyDict_GetItemString(c, "filter_ids");
-  if (o && o != Py_None) {
-    PyObject *seq = PySequence_Fast(o, "filter_ids must be a sequence");
-    if (!seq) return -1;
-    e->n_filter = (int)PySequence_Fast_GET_SIZE(seq);
-    e->filter_ids = PyMem_Calloc((size_t)(e->n_filter + 1), sizeof(uint32_t));
-    for (int i = 0; i < e->n_filter; i++)
-      e->filter_ids[i] = (uint32_t)PyLong_AsUnsignedLong(PySequence_Fast_GET_ITEM(seq, i));
-    Py_DECREF(seq);
-    if (PyErr_Occurred()) return -1;
-  }
+  if (wire_config(&e->w, c) < 0) return -1;
   o = PyDict_GetItemString(c, "own_ids");
   if (!o || !PyTuple_Check(o) || PyTuple_GET_SIZE(o) > 8) {
     PyErr_SetString(PyExc_ValueError, "engine config: own_ids must be a tuple of at most 8");
@@ -1238,8 +820,9 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
   e->n_own = (int)PyTuple_GET_SIZE(o);
   for (int i = 0; i < e->n_own; i++)
     e->own_ids[i] = (uint32_t)PyLong_AsUnsignedLong(PyTuple_GET_ITEM(o, i));
-  if (get_int(c, "fd_frames", &e->fd_frames) < 0 || get_int(c, "foreign_mask", &e->foreign_mask) < 0 ||
-      get_msg(c, "command", &e->cmd) < 0 || get_msg(c, "encoder", &e->enc) < 0 ||
+  e->fd_frames = e->w.fd_frames;
+  if (get_int(c, "foreign_mask", &e->foreign_mask) < 0 ||
+      get_msg_key(c, "command", &e->cmd) < 0 || get_msg_key(c, "encoder", &e->enc) < 0 ||
       get_int(c, "ci_answers", &e->ci_answers) < 0 || get_int(c, "ci_va", &e->ci_va) < 0 ||
       get_int(c, "ci_vb", &e->ci_vb) < 0 || get_int(c, "ci_vc", &e->ci_vc) < 0 ||
       get_int(c, "ci_enable", &e->ci_enable) < 0 || get_int(c, "ei_seq", &e->ei_seq) < 0 ||
@@ -1254,7 +837,7 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
         get_double(c, "sample_time_max", &e->sample_time_max) < 0)
       return -1;
   } else {
-    if (get_msg(c, "currents", &e->cur) < 0 || get_int(c, "ui_seq", &e->ui_seq) < 0 ||
+    if (get_msg_key(c, "currents", &e->cur) < 0 || get_int(c, "ui_seq", &e->ui_seq) < 0 ||
         get_int(c, "ui_ia", &e->ui_ia) < 0 || get_int(c, "ui_ib", &e->ui_ib) < 0 ||
         get_int(c, "ui_ic", &e->ui_ic) < 0)
       return -1;
@@ -1272,7 +855,7 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
   /* plant */
   Plant *p = &e->plant;
   o = PyDict_GetItemString(c, "motor");
-  if (!o || !(motor = (char *)PyUnicode_AsUTF8(o))) {
+  if (!o || !(motor = PyUnicode_AsUTF8(o))) {
     if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "engine config lacks motor");
     return -1;
   }
@@ -1340,6 +923,7 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
       get_int(c, "watchdog", &e->watchdog) < 0 || get_int(c, "reset_after", &e->reset_after) < 0 ||
       get_double(c, "i_max", &e->i_max) < 0 || get_double(c, "w_max", &e->w_max) < 0 ||
       get_ll(c, "frames_cap", &frames_cap) < 0 || get_ll(c, "rows_cap", &rows_cap) < 0 ||
+      get_int(c, "frames_fd", &e->frames.fd) < 0 || get_int(c, "rows_fd", &e->rows.fd) < 0 ||
       get_int(c, "dur_bins", &bins) < 0 || get_double(c, "dur_inv_log_ratio",
                                                       &e->latency.inv_log_ratio) < 0 ||
       get_double(c, "mon_rel_tolerance", &rel_tol) < 0 ||
@@ -1366,17 +950,41 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
   e->latency.bins = e->lateness.bins = bins;
   e->latency.counts = PyMem_Calloc((size_t)bins, sizeof(long long));
   e->lateness.counts = PyMem_Calloc((size_t)bins, sizeof(long long));
-  e->frames_cap = (Py_ssize_t)frames_cap;
-  e->rows_cap = (Py_ssize_t)rows_cap;
-  e->frames = PyMem_Malloc((size_t)frames_cap * SPOOL_FRAME);
-  e->rows = PyMem_Malloc((size_t)rows_cap * (size_t)e->row_width * sizeof(double));
+  e->frames.cap = frames_cap;
+  e->frames.rec = SPOOL_FRAME;
+  e->rows.cap = rows_cap;
+  e->rows.rec = (size_t)e->row_width * sizeof(double);
+  e->frames.buf = PyMem_Malloc((size_t)frames_cap * e->frames.rec);
+  e->rows.buf = PyMem_Malloc((size_t)rows_cap * e->rows.rec);
   e->sent = PyMem_Calloc((size_t)e->seq_modulo, sizeof(long long));
-  if (!e->frames || !e->rows || !e->sent || !e->latency.counts || !e->lateness.counts) {
+  if (!e->frames.buf || !e->rows.buf || !e->sent || !e->latency.counts || !e->lateness.counts) {
     PyErr_NoMemory();
     return -1;
   }
   for (int i = 0; i < R_COUNT; i++) e->first_reject_ns[i] = -1;
   e->late_publication_ns = e->period_ns / 2;
+  PyObject *tv;
+  if (get_msg_key(c, "status", &e->status) < 0 || get_msg_key(c, "timing", &e->timing) < 0 ||
+      get_int(c, "si_state", &e->si_state) < 0 || get_int(c, "si_fault", &e->si_fault) < 0 ||
+      get_int(c, "si_time", &e->si_time) < 0 || get_int(c, "si_missed", &e->si_missed) < 0 ||
+      get_int(c, "si_rx", &e->si_rx) < 0 || get_int(c, "state_running", &e->state_running) < 0 ||
+      get_int(c, "state_safe", &e->state_safe) < 0 || get_int(c, "fault_none", &e->fault_none) < 0 ||
+      get_int(c, "fault", &e->fault) < 0 || get_int(c, "status_counter", &e->status_counter) < 0 ||
+      get_int(c, "timing_counter", &e->timing_counter) < 0 ||
+      get_double(c, "sim_time_max", &e->sim_time_max) < 0 ||
+      get_double(c, "missed_max", &e->missed_max) < 0 ||
+      get_double(c, "rx_errors_max", &e->rx_errors_max) < 0 ||
+      get_ll(c, "lost_base", &e->lost_base) < 0 || get_ll(c, "rejected_base", &e->rejected_base) < 0 ||
+      get_ll(c, "missed_on_wire", &e->missed_on_wire) < 0)
+    return -1;
+  tv = PyDict_GetItemString(c, "timing_values");
+  if (!tv || !PyTuple_Check(tv) || PyTuple_GET_SIZE(tv) != e->timing.nsig) {
+    PyErr_SetString(PyExc_ValueError, "engine config: timing_values, one per signal");
+    return -1;
+  }
+  for (int i = 0; i < e->timing.nsig; i++)
+    e->timing_values[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(tv, i));
+  if (PyErr_Occurred()) return -1;
   e->phase = PH_FINISHED; /* start() arms it */
   (void)kw;
   return 0;
@@ -1408,6 +1016,14 @@ static PyObject *Engine_start(Engine *e, PyObject *args) {
   e->wall_to_clock = mono_ns() - (long long)nearbyint(wall_s() * 1e9);
   e->heard_ns = mono_ns();
   e->phase = PH_START;
+  if (!e->writer_running) {
+    int r = pthread_create(&e->writer, NULL, writer_main, e);
+    if (r) {
+      errno = r;
+      return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    e->writer_running = 1;
+  }
   Py_RETURN_NONE;
 }
 
@@ -1425,14 +1041,38 @@ static PyObject *Engine_send(Engine *e, PyObject *args) {
   Py_RETURN_NONE;
 }
 
-/* take_records(): (frames in the spool format, trace rows as float64 bytes, rows) */
-static PyObject *Engine_take_records(Engine *e, PyObject *Py_UNUSED(ignored)) {
-  PyObject *r = Py_BuildValue("(y#y#n)", (const char *)e->frames,
-                              (Py_ssize_t)(e->n_frames * SPOOL_FRAME), (const char *)e->rows,
-                              (Py_ssize_t)(e->n_rows * e->row_width * (Py_ssize_t)sizeof(double)),
-                              e->n_rows);
-  if (r) e->n_frames = e->n_rows = 0;
-  return r;
+/* close_records(): the writer thread writes what is left and ends; returns (frames written,
+ * rows written, errno or 0, 0 frames / 1 rows for the file that failed) */
+static PyObject *Engine_close_records(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  if (e->writer_running) {
+    __atomic_store_n(&e->writer_stop, 1, __ATOMIC_RELEASE);
+    Py_BEGIN_ALLOW_THREADS
+    pthread_join(e->writer, NULL);
+    Py_END_ALLOW_THREADS
+    e->writer_running = 0;
+  }
+  return Py_BuildValue("(LLii)", e->frames.written, e->rows.written, e->write_errno,
+                       e->write_which);
+}
+
+/* send_status(t, state, fault): EmulatorStatus and EmulatorTiming now (the node entered or
+ * left its safe state); the fault code stays for the periodic ones */
+static PyObject *Engine_send_status(Engine *e, PyObject *args) {
+  double t;
+  int state, fault;
+  if (!PyArg_ParseTuple(args, "dii", &t, &state, &fault)) return NULL;
+  e->fault = fault;
+  if (send_status(e, t, state) < 0) return PyErr_SetFromErrno(PyExc_OSError);
+  Py_RETURN_NONE;
+}
+
+/* set_rx_extra(n): what the node rejected itself (frames it classified in Python), for
+ * EmulatorStatus.RxErrors */
+static PyObject *Engine_set_rx_extra(Engine *e, PyObject *args) {
+  long long n;
+  if (!PyArg_ParseTuple(args, "L", &n)) return NULL;
+  e->rx_extra = n;
+  Py_RETURN_NONE;
 }
 
 static PyObject *dur_tuple(Dur *d) {
@@ -1462,16 +1102,21 @@ static PyObject *Engine_stats(Engine *e, PyObject *Py_UNUSED(ignored)) {
                                 e->mon_early, "late", e->mon_late, "timeouts", e->mon_timeouts,
                                 "no_new_data", e->mon_no_new);
   return Py_BuildValue(
-      "{s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:N,s:N,s:N,s:N,s:N,"
-      "s:N,s:d,s:L,s:i,s:L}",
+      "{s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:N,s:N,s:N,s:N,"
+      "s:d,s:L,s:i,s:L,s:L}",
       "used", e->used, "late", e->late, "disabled", e->disabled, "saturated", e->saturated,
       "misses", e->misses, "emulator_misses", e->emulator_misses, "commands_lost",
       e->commands_lost, "tick_misses", e->tick_misses, "overrun_periods", e->overrun_periods,
       "overrun_events", e->overrun_events, "worst_overrun_ns", e->worst_overrun_ns, "rx_total",
-      e->rx_total, "tx", e->tx, "own_echoes", e->own_echoes, "bad_frames", e->bad_datagrams,
+      e->rx_total, "tx", e->tx, "own_echoes", e->w.own_echoes, "bad_frames", e->w.bad_frames,
       "heard_ns", e->heard_ns, "reasons", reasons, "first_reject_ns", first, "e2e", e2e,
-      "latency", dur_tuple(&e->latency), "lateness", dur_tuple(&e->lateness), "monitor", mon,
-      "last_cmd_t", e->last_cmd_t, "k", e->k, "safe", e->safe, "no_new", e->no_new);
+      "monitor", mon, "last_cmd_t", e->last_cmd_t, "k", e->k, "safe", e->safe, "no_new",
+      e->no_new, "record_waits", e->record_waits);
+}
+
+/* durations(): (latency, tick lateness), each (count, max, bin counts): at the end only */
+static PyObject *Engine_durations(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  return Py_BuildValue("(NN)", dur_tuple(&e->latency), dur_tuple(&e->lateness));
 }
 
 static PyObject *Engine_state(Engine *e, PyObject *Py_UNUSED(ignored)) {
@@ -1497,11 +1142,7 @@ static PyObject *Engine_remember(Engine *e, PyObject *args) {
   const char *data;
   Py_ssize_t n;
   if (!PyArg_ParseTuple(args, "y#", &data, &n)) return NULL;
-  long long now = mono_ns();
-  echo_expire(e, now);
-  e->echo_hash[e->echo_tail & (ECHO_CAP - 1)] = fnv1a((const uint8_t *)data, (size_t)n);
-  e->echo_ns[e->echo_tail & (ECHO_CAP - 1)] = now;
-  e->echo_tail++;
+  echo_remember(&e->w, (const uint8_t *)data, (size_t)n);
   Py_RETURN_NONE;
 }
 
@@ -1511,7 +1152,8 @@ static PyObject *Engine_request_reset(Engine *e, PyObject *Py_UNUSED(ignored)) {
 }
 
 static PyObject *Engine_counters(Engine *e, PyObject *Py_UNUSED(ignored)) {
-  return Py_BuildValue("(ii)", e->enc_counter, e->cur_counter);
+  return Py_BuildValue("(iiiiL)", e->enc_counter, e->cur_counter, e->status_counter,
+                       e->timing_counter, e->missed_on_wire);
 }
 
 /* step(x, u): one control period of the plant alone, for the tests against the Python
@@ -1586,9 +1228,12 @@ static PyMethodDef Engine_methods[] = {
     {"run", (PyCFunction)Engine_run, METH_NOARGS, "Tick until an event needs Python."},
     {"start", (PyCFunction)Engine_start, METH_VARARGS, "Arm the loop at tick 1."},
     {"send", (PyCFunction)Engine_send, METH_VARARGS, "Send a frame (not recorded here)."},
-    {"take_records", (PyCFunction)Engine_take_records, METH_NOARGS, "Frames and rows so far."},
+    {"close_records", (PyCFunction)Engine_close_records, METH_NOARGS, "Flush and stop."},
+    {"send_status", (PyCFunction)Engine_send_status, METH_VARARGS, "Status frames now."},
+    {"set_rx_extra", (PyCFunction)Engine_set_rx_extra, METH_VARARGS, "Python's rejects."},
     {"stats", (PyCFunction)Engine_stats, METH_NOARGS, "The counters."},
     {"state", (PyCFunction)Engine_state, METH_NOARGS, "(x, u, sim_time)."},
+    {"durations", (PyCFunction)Engine_durations, METH_NOARGS, "Latency and lateness."},
     {"feed", (PyCFunction)Engine_feed, METH_VARARGS, "A command decoded in Python."},
     {"remember", (PyCFunction)Engine_remember, METH_VARARGS, "A datagram sent before."},
     {"request_reset", (PyCFunction)Engine_request_reset, METH_NOARGS, "A RESET_FAULT came."},
@@ -1756,7 +1401,7 @@ PyMODINIT_FUNC PyInit__rtengine(void) {
   PyModule_AddIntConstant(m, "EV_STATUS", EV_STATUS);
   PyModule_AddIntConstant(m, "EV_SAFE", EV_SAFE);
   PyModule_AddIntConstant(m, "EV_RESET", EV_RESET);
-  PyModule_AddIntConstant(m, "EV_FLUSH", EV_FLUSH);
+  PyModule_AddIntConstant(m, "EV_WRITE_ERROR", EV_WRITE_ERROR);
   PyModule_AddIntConstant(m, "EV_SEND_ERROR", EV_SEND_ERROR);
   PyModule_AddIntConstant(m, "EV_CLIPPED", EV_CLIPPED);
   PyModule_AddIntConstant(m, "SAFE_OVERCURRENT", SAFE_OVERCURRENT);

@@ -22,22 +22,19 @@ takes the Python engine, and the report's ``engine`` says which ran and why.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from drive_hil.engine_choice import requested
 from drive_hil.errors import ConfigError
 from drive_hil.timing import Durations
 from drive_hil.wire.e2e import E2EStatus
 
-if TYPE_CHECKING:
-    from drive_hil.emulator.node import EmulatorNode
-
-ENGINE_VARIABLE = "DRIVE_HIL_ENGINE"
-ENGINE_CHOICES = ("auto", "compiled", "python")
+#: the engines drive an EmulatorNode (drive_hil.emulator.node), which imports this module
+EmulatorNode = Any
 
 try:  # the optional extension
     from drive_hil.emulator import _rtengine as _compiled
@@ -58,15 +55,6 @@ def compiled_status() -> tuple[bool, str]:
     if _compiled is None:
         return False, f"the compiled engine is not built ({_IMPORT_ERROR})"
     return True, ""
-
-
-def requested() -> str:
-    """``DRIVE_HIL_ENGINE``, checked: a wrong value is a configuration error."""
-    value = os.environ.get(ENGINE_VARIABLE, "auto").strip().lower() or "auto"
-    if value not in ENGINE_CHOICES:
-        raise ConfigError(f"{ENGINE_VARIABLE}={value!r} is not one of "
-                          f"{', '.join(ENGINE_CHOICES)}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -108,6 +96,10 @@ def compiled_cannot_run(node: EmulatorNode) -> str:
                 "drive-hil's udp_multicast and socketcan links)")
     if node.wire.active or node.rx_wire.active or node.plant_faults.active:
         return "faults are injected (the Python engine applies them)"
+    from drive_hil.records import StreamRecorder
+
+    if not isinstance(node.rec, StreamRecorder):
+        return "records in memory (the compiled engine streams them to spool files)"
     return ""
 
 
@@ -348,12 +340,31 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
                load=(_LOADS[ld.kind], float(getattr(ld, "torque_nm", 0.0)),
                      float(ld.start_s), float(ld.end_s), float(getattr(ld, "hold_s", 1.0)),
                      b"" if table is None else np.ascontiguousarray(table, "<f8").tobytes()))
+    st, ti = p.status.index, p.timing.index
+    timing_values = [0.0] * len(p.timing.signal_names)
+    for name, v in zip(("RunMode", "FrameFormat", "ControlPeriod", "StatusPeriod"),
+                       node.timing_values, strict=True):
+        timing_values[ti[name]] = float(v)
+    cfg.update(status=_message(p.status), timing=_message(p.timing), si_state=st["DriveState"],
+               si_fault=st["FaultCode"], si_time=st["SimTime"], si_missed=st["MissedCommands"],
+               si_rx=st["RxErrors"], state_running=int(node.S.RUNNING),
+               state_safe=int(node.S.SAFE_STATE), fault_none=int(node.F.NONE),
+               fault=int(node.fault), status_counter=node.counters[p.STATUS],
+               timing_counter=node.counters[p.TIMING], timing_values=tuple(timing_values),
+               sim_time_max=node.sim_time_max, missed_max=float(node.missed_max),
+               rx_errors_max=float(node.rx_errors_max), lost_base=node.commands_lost,
+               rejected_base=node.rx.rejected, missed_on_wire=node.missed_on_wire)
+    rec = node.rec
+    rec.flush()  # what the recorder holds goes first; the engine's writer appends the rest
+    cfg.update(frames_fd=rec._ff.fileno(), rows_fd=rec._tf.fileno())
     tm = sc.timing
     rx = node.e2e[p.COMMAND]
     cfg.update(n=sc.cycles, period_ns=round(node.dt * 1e9), spin_ns=round(sc.run.spin_us * 1e3),
                status_every=max(1, round(sc.run.status_period_s / node.dt)),
                watchdog=sc.run.watchdog_periods, reset_after=sc.run.watchdog_periods,
-               i_max=node.i_max, w_max=node.w_max, frames_cap=8192, rows_cap=4096,
+               i_max=node.i_max, w_max=node.w_max,
+               # about a second of records at 20 kHz: the writer thread drains every 2 ms
+               frames_cap=1 << 16, rows_cap=1 << 15,
                dur_bins=Durations.BINS, dur_inv_log_ratio=1.0 / np.log(Durations.RATIO),
                mon_rel_tolerance=tm.rel_tolerance,
                mon_abs_min=-1.0 if tm.abs_min_s is None else tm.abs_min_s,
@@ -399,10 +410,12 @@ class CompiledEngine:
         self._base = {k: node.counts[k] for k in _COUNTS}
         self._lost_base = node.commands_lost
         self._reasons = dict.fromkeys(_REASONS, 0)
+        self._py_rejected = 0
         eng.start(tuple(x), tuple(u), tuple(first), node.clock.now_ns(), first_sent_ns)
         node.link = _EngineLink(link, eng)
+        # EmulatorStatus goes out from the engine, with its counters
+        node.status_sender = lambda t: eng.send_status(t, int(node.state), int(node.fault))
         bar = node.progress_bar(node.sc.cycles)
-        last_bar = 0
         try:
             while True:
                 code, payload = eng.run()
@@ -416,14 +429,6 @@ class CompiledEngine:
                     ts, datagram, sim_time = payload
                     node.sim_time = sim_time
                     self._raw(ts, datagram)
-                elif code == _compiled.EV_STATUS:
-                    self._pull()
-                    node._send_status(payload[0])
-                    self._drain()
-                    if bar is not None:
-                        k = eng.stats()["k"]
-                        bar.update(k - last_bar)
-                        last_bar = k
                 elif code == _compiled.EV_SAFE:
                     self._safe(*payload)
                 elif code == _compiled.EV_RESET:
@@ -435,22 +440,44 @@ class CompiledEngine:
                         node._saturated("RotorSpeed", t)
                     if bits & 2:
                         node._saturated("Current", t)
-                elif code == _compiled.EV_FLUSH:
-                    self._drain()
+                elif code == _compiled.EV_WRITE_ERROR:
+                    raise self._write_error(payload)
                 elif code == _compiled.EV_SEND_ERROR:
                     raise OSError(payload[0], payload[1])
         finally:
             node.link = link
-            self._drain()
+            node.status_sender = None
+            written = eng.close_records()
             self._pull(final=True)
+            rec = node.rec  # what the writer thread wrote, whatever ended the loop
+            rec.frame_count += written[0]
+            rec.row_count += written[1]
             if bar is not None:
+                bar.update(node.cycle)
                 bar.close()
+        if written[2]:
+            import os
+
+            raise self._write_error((written[2], written[3], os.strerror(written[2])))
         return int(payload[0])
+
+    def _write_error(self, payload: tuple[int, int, str]) -> Exception:
+        from drive_hil.records import RecordError
+
+        _err, which, text = payload
+        rec = self.node.rec
+        path = rec.frames_path if which == 0 else rec.trace_path
+        return RecordError(f"cannot write {path}: {text}")
 
     # -- events
     def _frame(self, frame: tuple[float, int, bytes, int]) -> None:
         node = self.node
+        before = node.rx.rejected
         node._classify(frame)  # never a command of this axis: the engine takes those
+        grown = node.rx.rejected - before
+        if grown:
+            self._py_rejected += grown
+            self.eng.set_rx_extra(self._py_rejected)
         if node.reset_requested:
             node.reset_requested = False
             self.eng.request_reset()
@@ -490,11 +517,7 @@ class CompiledEngine:
             node._enter_safe(t, node.F.OVERSPEED,
                              f"speed {value / RPM:.0f} rpm above {node.w_max / RPM:.0f} rpm")
 
-    # -- records and counters
-    def _drain(self) -> None:
-        frames, rows, n_rows = self.eng.take_records()
-        self.node.rec.add_block(frames, rows, n_rows)
-
+    # -- counters
     def _pull(self, final: bool = False) -> None:
         """The engine's counters into the node's (the node's own stay the node's)."""
         node, st = self.node, self.eng.stats()
@@ -519,14 +542,17 @@ class CompiledEngine:
         if not final:
             return
         node.final_state = x
-        node.cycle = node.rec.rows_recorded()
+        node.cycle = st["k"] - 1
         node.tx += st["tx"]
         p = node.proto
-        enc, cur = self.eng.counters()
+        enc, cur, status, timing, missed_on_wire = self.eng.counters()
         if p.fd:
             node.counters[p.SENSOR] = enc
         else:
             node.counters[p.ENCODER], node.counters[p.CURRENTS] = enc, cur
+        node.counters[p.STATUS], node.counters[p.TIMING] = status, timing
+        node.missed_on_wire = missed_on_wire
+        node.record_waits = st["record_waits"]
         rx = node.e2e[p.COMMAND]
         *statuses, lost, last, candidate = st["e2e"]
         for status, n in zip(E2EStatus, statuses, strict=True):
@@ -534,8 +560,9 @@ class CompiledEngine:
         rx.lost += lost
         rx.last_counter = None if last < 0 else last
         rx.candidate = None if candidate < 0 else candidate
-        _merge(node.latency, st["latency"])
-        _merge(node.lateness, st["lateness"])
+        latency, lateness = self.eng.durations()
+        _merge(node.latency, latency)
+        _merge(node.lateness, lateness)
         mon, m = node.cmd_monitor, st["monitor"]
         mon.count += m["frames"]
         mon.early += m["early"]

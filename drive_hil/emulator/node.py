@@ -91,7 +91,10 @@ class EmulatorResult:
     mode: str
     cycles: int
     sim_time_s: float
+    #: from run() to the end (a real-time run's floor and the start-up handshake included)
     wall_time_s: float
+    #: the loop's own: from the first period to the end
+    loop_wall_time_s: float
     tx: int
     rx: int
     commands_used: int
@@ -136,6 +139,7 @@ class EmulatorResult:
             "cycles": self.cycles,
             "sim_time_s": round(self.sim_time_s, 9),
             "wall_time_s": round(self.wall_time_s, 6),
+            "loop_wall_time_s": round(self.loop_wall_time_s, 6),
             "cpu_s": round(self.cpu_s, 6),
             "frames": {"tx": self.tx, "rx": self.rx},
             "commands": {
@@ -285,6 +289,11 @@ class EmulatorNode:
         self.engine: Any = None
         self.overrun = {"events": 0, "periods": 0, "worst_ns": 0}
         self.floor: dict[str, Any] = {}
+        self.sched = "other"
+        self.latched_at_end: bool | None = None
+        #: while the compiled engine runs: it sends EmulatorStatus (drive_hil.emulator.engine)
+        self.status_sender: Any = None
+        self.record_waits = 0
         self.final_state: tuple[float, ...] | None = None
 
     def overrun_rate(self, n_done: int) -> float:
@@ -401,6 +410,9 @@ class EmulatorNode:
             entry[0] += 1
 
     def _send_status(self, sim_time: float) -> None:
+        if self.status_sender is not None:  # the compiled engine sends it, with its counters
+            self.status_sender(sim_time)
+            return
         # the DBC's counters saturate and never count down (the final tally of lost
         # commands is recomputed at the end of a real-time run, and may be lower)
         self.missed_on_wire = max(self.missed_on_wire, min(self.commands_lost, self.missed_max))
@@ -576,6 +588,7 @@ class EmulatorNode:
         self.counts = {"used": 0, "late": 0, "disabled": 0, "saturated": 0, "misses": 0,
                        "would_miss": 0, "reoffers": 0, "emulator_misses": 0}
         self.cycle = 0
+        self.loop0 = 0
         self.heard_ns = clock.now_ns()
         self.overrun = {"events": 0, "periods": 0, "worst_ns": 0}
         try:
@@ -598,12 +611,24 @@ class EmulatorNode:
         return self._result("interrupted", self.rec.rows_recorded())
 
     def _run(self, x: tuple[float, ...]) -> EmulatorResult:
-        sc, clock = self.sc, self.clock
-        if sc.run.mode == "realtime" and sc.run.floor_s > 0:
-            from drive_hil.emulator.engine import timer_floor
+        sc, _clock = self.sc, self.clock
+        if sc.run.mode == "realtime":
+            return self._run_on_rig_priority(x)
+        return self._run_started(x)
 
-            # the host's timer floor at this rate, beside the run's own late rate
-            self.floor = timer_floor(1.0 / self.dt, sc.run.floor_s)
+    def _run_on_rig_priority(self, x: tuple[float, ...]) -> EmulatorResult:
+        from drive_hil.emulator.engine import timer_floor
+        from drive_hil.timing import RigPriority
+
+        with RigPriority(self.sc.run.rig_priority) as rig:
+            self.sched = rig.sched
+            if self.sc.run.floor_s > 0:
+                # the host's timer floor at this rate and priority, beside the run's own
+                self.floor = timer_floor(1.0 / self.dt, self.sc.run.floor_s)
+            return self._run_started(x)
+
+    def _run_started(self, x: tuple[float, ...]) -> EmulatorResult:
+        sc, clock = self.sc, self.clock
         first, sent_ns = self._handshake(x)
         if first is None:
             self.state, self.fault = self.S.SAFE_STATE, self.F.COMMAND_TIMEOUT
@@ -615,6 +640,7 @@ class EmulatorNode:
             return self._result("no_controller", 0)
         self.latency.add(clock.now_ns() - sent_ns)
         self.state = self.S.RUNNING
+        self.loop0 = clock.now_ns()  # the loop's own wall time starts here
         if sc.run.mode == "realtime":
             _set_timer_slack(1)
             # the loop makes no reference cycles; the cyclic collector would only stop it for
@@ -635,8 +661,10 @@ class EmulatorNode:
             reason = "safe_state" if self.state is self.S.SAFE_STATE else "finished"
         if sc.run.mode == "realtime" and self.overrun_rate(n_done) > sc.run.max_overrun_rate:
             reason = "rig_overrun"  # the host could not hold the period: the rig's verdict
-        if self.state is self.S.RUNNING:
-            self.state = self.S.FINISHED
+        # the run is over whatever its state: FINISHED tells the controller so (a latched
+        # safe state keeps its FaultCode in the frame, and stays in the report)
+        self.latched_at_end = self.state is self.S.SAFE_STATE
+        self.state = self.S.FINISHED
         for _ in range(3):  # tell the controller; repeated in case one is lost
             self._send_status(n_done * self.dt)
         return self._result(reason, n_done)
@@ -742,7 +770,9 @@ class EmulatorNode:
             self._send_sensors(seq, x, t)
 
     def _result(self, exit_reason: str, n_done: int) -> EmulatorResult:
-        wall = (self.clock.now_ns() - self.wall0) * 1e-9
+        now = self.clock.now_ns()
+        wall = (now - self.wall0) * 1e-9
+        loop_wall = (now - self.loop0) * 1e-9 if self.loop0 else 0.0
         self.rec.flush()
         injected = dict(self.plant_faults.injected)
         for faults in (self.wire, self.rx_wire):
@@ -754,7 +784,8 @@ class EmulatorNode:
                 "reason": safe_events[0]["reason"] if safe_events else None,
                 "fault": safe_events[0]["fault"] if safe_events else None,
                 "last_command_s": safe_events[0].get("last_command_s") if safe_events else None,
-                "latched_at_end": self.state is self.S.SAFE_STATE}
+                "latched_at_end": (self.latched_at_end if self.latched_at_end is not None
+                                   else self.state is self.S.SAFE_STATE)}
         timing = {}
         if self.sc.run.mode == "realtime":
             timing = {"VoltageCommand": self.cmd_monitor.summary()}
@@ -764,7 +795,8 @@ class EmulatorNode:
         c = self.counts
         return EmulatorResult(
             exit_reason=exit_reason, mode=self.sc.run.mode, cycles=n_done,
-            sim_time_s=n_done * self.dt, wall_time_s=wall, tx=self.tx, rx=self.rx_total,
+            sim_time_s=n_done * self.dt, wall_time_s=wall, loop_wall_time_s=loop_wall,
+            tx=self.tx, rx=self.rx_total,
             commands_used=c["used"], commands_lost=self.commands_lost, commands_late=c["late"],
             deadline_misses=c["misses"], output_disabled_cycles=c["disabled"],
             voltage_saturated_cycles=c["saturated"], safe_state=safe, rx_counters=self.rx,
@@ -778,7 +810,8 @@ class EmulatorNode:
             frames=self.rec.frames if isinstance(self.rec, MemoryRecorder) else [],
             sensor_saturation=self.saturation,
             fault_reactions=self._final_reactions(),
-            engine=self.engine.summary() if self.engine is not None else {},
+            engine=(self.engine.summary() | {"sched": self.sched}
+                    if self.engine is not None else {}),
             overrun=self._overrun_summary(n_done), floor=self.floor,
         )
 

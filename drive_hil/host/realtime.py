@@ -57,3 +57,4 @@ def apply(sc: Scenario, role: str) -> dict[str, object]:
                               "CAP_SYS_NICE or an rtprio limit)") from exc
         done["sched_fifo"] = r.realtime_priority
     return done
+
