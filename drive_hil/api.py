@@ -198,22 +198,16 @@ def _report(sc: Scenario, bus: can.BusABC, emu: Any, ctrl: Any,
     from drive_hil.report import build_report
     from drive_hil.runner import REPORT_JSON, write_json
 
-    safe = emu.safe_state
-    problems = [] if emu.exit_reason == "finished" else [
-        f"emulator ended: {emu.exit_reason}"
-        + (f" ({safe['reason']})" if safe.get("entered") and safe.get("reason") else "")]
-    if ctrl is not None and ctrl.exit_reason != "finished":
-        problems.append(f"controller ended: {ctrl.exit_reason}")
+    problems = ([f"rig: interrupted by {signal.Signals(emu.interrupted_by).name}"]
+                if emu.interrupted_by is not None else [])
     trace = emu.trace
     data = build_report(sc, f"{bus.__class__.__name__}:{bus.channel_info}", emu.summary(),
                         ctrl.summary() if ctrl is not None else None, trace,
                         {"emulator": os.getpid(),
                          "controller": os.getpid() if ctrl is not None else None},
-                        emu.wall_time_s, problems)
+                        emu.wall_time_s, problems, controller_expected=ctrl is not None)
     data["ended_by"] = emu.exit_reason
     if emu.interrupted_by is not None:
-        data["problems"] = [f"interrupted by {signal.Signals(emu.interrupted_by).name}",
-                            *data["problems"]]
         data["passed"] = False
     data["in_process"] = True
     report = Report(json.loads(Report(data).to_json(indent=None)))

@@ -107,19 +107,79 @@ def provenance(sc: Scenario) -> dict[str, Any]:
     }
 
 
+#: the sides a problem can name: the rig (the emulator, its host, the run itself), the
+#: controller under test, or the bus (another sender, the wire's ranges)
+RIG, CONTROLLER, BUS = "rig", "controller", "bus"
+#: exit status of a run that failed on the rig's side (a controller's failure is 1)
+RIG_EXIT = 3
+
+
+def side_of(problem: str) -> str:
+    """The side a problem line names (its prefix)."""
+    head = problem.partition(":")[0]
+    return head if head in (RIG, CONTROLLER, BUS) else RIG
+
+
+def _rate(hz: float) -> str:
+    return f"{hz / 1000:g} kHz" if hz >= 1000 else f"{hz:g} Hz"
+
+
+def rig_overrun_problem(sc: Scenario, emu: dict[str, Any]) -> str:
+    """One line for a run the rig could not hold, its host's floor beside it."""
+    o = emu.get("overrun") or {}
+    floor = emu.get("floor") or {}
+    sched = (emu.get("engine") or {}).get("sched", "other")
+    hz = 1.0 / sc.run.control_period_s
+    floor_text = (f"; the host's timer floor before the run: {floor['late_rate']:.2%} of "
+                  f"{floor['ticks']} ticks late" if floor.get("ticks") else "")
+    return (f"rig: the emulator could not hold {_rate(hz)} on this host: "
+            f"{o.get('periods', 0)} of {emu.get('cycles', 0)} periods overran "
+            f"({o.get('events', 0)} late wake-ups, worst {o.get('worst_late_us', 0):.0f} us; "
+            f"run.max_overrun_rate = {sc.run.max_overrun_rate:g}; scheduler {sched})"
+            f"{floor_text}; `drive-hil doctor` lists the rates this host holds")
+
+
+def problems_of(sc: Scenario, emu: dict[str, Any] | None, ctrl: dict[str, Any] | None,
+                controller_expected: bool = True) -> list[str]:
+    """How each node ended, each line naming its side. The one place that says it: the
+    runner, the emulator alone and the in-process API all use it."""
+    out = []
+    if controller_expected:
+        if ctrl is None:
+            out.append("controller: wrote no results")
+        elif ctrl.get("exit_reason") != "finished":
+            out.append(f"controller: ended: {ctrl.get('exit_reason')}")
+    if emu is None:
+        return [*out, "rig: the emulator wrote no results"]
+    reason = emu.get("exit_reason")
+    safe = emu.get("safe_state") or {}
+    if reason == "rig_overrun":
+        out.append(rig_overrun_problem(sc, emu))
+    elif reason == "no_controller":
+        out.append(f"controller: no controller answered within {sc.run.startup_timeout_s:g} s"
+                   + (f" ({safe['reason']})" if safe.get("reason") else ""))
+    elif reason not in ("finished", "interrupted"):
+        # the safe state: the controller's commands (or their absence) brought it
+        out.append(f"controller: the emulator ended in its safe state ({reason})"
+                   + (f": {safe['reason']}" if safe.get("entered") and safe.get("reason")
+                      else ""))
+    return out
+
+
 def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None) -> list[str]:
     """Frames on a node's own IDs that it did not send: another node of its kind on the axis
     (two runs on one bus and axis, a forgotten ECU)."""
     out = []
     n = emu.get("rx_counters", {}).get("foreign_sender", 0)
     if n:
-        out.append(f"another sender on axis {sc.run.axis}: {n} frames with the emulator's IDs "
+        out.append(f"bus: another sender on axis {sc.run.axis}: {n} frames with the "
+                   "emulator's IDs "
                    "(its sensor frames, EmulatorStatus) that this emulator did not "
                    "send: is a second emulator on the bus?")
     n = (ctrl or {}).get("rx_rejected", {}).get("foreign_sender", 0)
     if n:
-        out.append(f"another sender on axis {sc.run.axis}: {n} frames with the controller's "
-                   "IDs (VoltageCommand, ControllerEstimates, DriveRequest) that this "
+        out.append(f"bus: another sender on axis {sc.run.axis}: {n} frames with the "
+                   "controller's IDs (VoltageCommand, ControllerEstimates, DriveRequest) that this "
                    "controller did not send: is a second controller on the bus?")
     return out
 
@@ -133,14 +193,15 @@ def period_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | No
     cp = sc.run.control_period_s
     announced = (ctrl or {}).get("emulator_period_s")
     if announced is not None and abs(announced - cp) > 0.5e-6:
-        out.append(f"the emulator announced a control period of {announced * 1e3:.4g} ms, "
+        out.append("controller: the emulator announced a control period of "
+                   f"{announced * 1e3:.4g} ms, "
                    f"the controller runs at {cp * 1e3:.4g} ms")
     cmd = (emu.get("timing") or {}).get("VoltageCommand")
     if sc.run.mode == "realtime" and cmd and cmd.get("frames", 0) > 10:
         off = cmd.get("early", 0) + cmd.get("late", 0)
         if off > 0.5 * cmd["frames"]:
-            out.append(f"{off} of {cmd['frames']} command intervals were outside the control "
-                       f"period's tolerance ({cmd.get('early', 0)} early, "
+            out.append(f"controller: {off} of {cmd['frames']} command intervals were outside "
+                       f"the control period's tolerance ({cmd.get('early', 0)} early, "
                        f"{cmd.get('late', 0)} late): is the controller running at "
                        f"{cp * 1e3:.4g} ms?")
     return out
@@ -151,7 +212,7 @@ def saturation_problems(emu: dict[str, Any]) -> list[str]:
     out = []
     for signal, s in (emu.get("sensor_saturation") or {}).items():
         what = "RotorSpeed" if signal == "RotorSpeed" else "a phase current (Current_a/b/c)"
-        out.append(f"{what} left the DBC range in {s['samples']} samples (first at "
+        out.append(f"bus: {what} left the DBC range in {s['samples']} samples (first at "
                    f"{s['first_at_s']:.4f} s): the wire carried the range's limit instead "
                    "(drive-hil describe shows the ranges)")
     return out
@@ -176,7 +237,10 @@ def build_report(
     processes: dict[str, int | None],
     wall_time_s: float,
     problems: list[str],
+    controller_expected: bool = True,
 ) -> dict[str, Any]:
+    """The report of a run: ``problems`` are the run's own lines (a signal, a wall timeout, a
+    process that died), each naming its side; how the nodes ended is added here."""
     track = tracking(sc, trace)
     c_e2e = (ctrl or {}).get("e2e", {})
     e2e_all = {**c_e2e, **emu.get("e2e", {})}
@@ -218,8 +282,15 @@ def build_report(
         criteria.append(_criterion("torque_ripple", torque_ripple(sc, trace), cr.torque_ripple))
     if math.isfinite(cr.miss_rate):
         criteria.append(_criterion("miss_rate", misses / cycles, cr.miss_rate))
-    problems = [*problems, *second_senders(sc, emu, ctrl), *saturation_problems(emu),
+    problems = [*problems, *problems_of(sc, emu, ctrl, controller_expected),
+                *second_senders(sc, emu, ctrl), *saturation_problems(emu),
                 *period_problems(sc, emu, ctrl)]
+    not_judged: list[str] = []
+    if emu.get("exit_reason") == "rig_overrun":
+        # the rig could not keep its time step: what followed is not the controller's
+        not_judged = [p for p in problems if side_of(p) == CONTROLLER]
+        problems = [p for p in problems if side_of(p) != CONTROLLER]
+        not_judged += [f"criterion {c['name']}" for c in criteria if not c["passed"]]
     safe_ok = cr.safe_state_allowed or not emu["safe_state"]["entered"]
     passed = all(c["passed"] for c in criteria) and not problems and safe_ok
     from drive_hil.describe import datasheet
@@ -263,6 +334,27 @@ def build_report(
         "emulator": {k: v for k, v in emu.items() if k != "estimates_series"},
         "controller": ctrl,
         "problems": problems,
+        "not_judged": not_judged,
+        "failed_side": None if passed else failed_side(problems),
         "criteria": criteria,
         "passed": bool(passed),
     }
+
+
+def failed_side(problems: list[str]) -> str:
+    """The side a failed run names: the rig's first (its lateness explains the rest), then
+    the bus's, else the controller's (criteria fail on the controller's control)."""
+    sides = {side_of(p) for p in problems}
+    for side in (RIG, BUS):
+        if side in sides:
+            return side
+    return CONTROLLER
+
+
+def exit_status(report: dict[str, Any], signum: int | None = None) -> int:
+    """0 passed, 1 a controller's failure, 3 the rig's (or the bus's), 128 + n a signal."""
+    if signum is not None:
+        return 128 + signum
+    if report.get("passed"):
+        return 0
+    return RIG_EXIT if report.get("failed_side") in (RIG, BUS) else 1

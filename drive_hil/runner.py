@@ -119,6 +119,18 @@ def exit_status_for(signum: int | None, passed: bool) -> int:
     return 0 if passed else 1
 
 
+def exit_status(report: dict[str, Any], signum: int | None = None) -> int:
+    from drive_hil.report import exit_status as of_report
+
+    return of_report(report, signum)
+
+
+def failed_side(problems: list[str]) -> str:
+    from drive_hil.report import failed_side as of_problems
+
+    return of_problems(problems)
+
+
 # ----------------------------------------------------------------------------- node processes
 
 
@@ -172,20 +184,20 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     finalize(out, sc.run.log_file)
     from drive_hil.report import build_report
 
-    safe = result.safe_state
-    problems = [] if result.exit_reason == "finished" else [
-        f"emulator ended: {result.exit_reason}"
-        + (f" ({safe['reason']})" if safe.get("entered") and safe.get("reason") else "")]
+    problems = ([f"rig: interrupted by {signal.Signals(result.interrupted_by).name}"]
+                if result.interrupted_by is not None else [])
     trace = _load_trace(out)
     emu = json.loads(json.dumps(clean(summary), default=str))
     emu["estimates_series"] = series
     report = build_report(sc, str(spec), emu, None, trace,
                           {"emulator": os.getpid(), "controller": None},
-                          result.wall_time_s, problems)
+                          result.wall_time_s, problems, controller_expected=False)
     report["log_file"] = str(out / sc.run.log_file)
+    report["ended_by"] = result.exit_reason
+    report["exit_status"] = exit_status(report, result.interrupted_by)
     write_json(out / REPORT_JSON, clean(report))
     print(verdict_line(report, out / REPORT_JSON))
-    return exit_status_for(result.interrupted_by, bool(report["passed"]))
+    return int(report["exit_status"])
 
 
 def verdict_line(report: dict[str, Any], path: Path) -> str:
@@ -294,6 +306,12 @@ def _node_cmd(role: str, sc: Scenario, spec: BusSpec, out: Path, sets: list[str]
 
 
 def _describe_exit(role: str, code: int | None) -> str | None:
+    side = "rig" if role == "emulator" else "controller"
+    why = _exit_text(role, code)
+    return None if why is None else f"{side}: {why}"
+
+
+def _exit_text(role: str, code: int | None) -> str | None:
     if code is None:
         return f"{role} did not exit in time and was killed"
     if code < 0:
@@ -388,9 +406,9 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     ended_by = ("interrupted" if kids.signum is not None
                 else "wall_timeout" if kids.timed_out else None)
     if kids.timed_out:
-        problems.insert(0, f"wall timeout: the run was stopped after {wall_timeout_s:g} s")
+        problems.insert(0, f"rig: wall timeout: the run was stopped after {wall_timeout_s:g} s")
     if kids.signum is not None:
-        problems.insert(0, f"interrupted by {signal.Signals(kids.signum).name}")
+        problems.insert(0, f"rig: interrupted by {signal.Signals(kids.signum).name}")
     log_frames = finalize(out, sc.run.log_file) if has_spools(out) else None
     emu = _read_json(out / EMULATOR_JSON)
     ctrl = _read_json(out / CONTROLLER_JSON)
@@ -398,7 +416,7 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     if emu is not None:
         emu["estimates_series"] = _load_npz(out / ESTIMATES_NPZ)
     if emu is None:
-        problems.append("the emulator wrote no results"
+        problems.append("rig: the emulator wrote no results"
                         + (" (its frames and trace up to the end are kept)" if log_frames
                            else ""))
         report: dict[str, Any] = {"scenario": sc.name, "passed": False, "problems": problems,
@@ -406,14 +424,6 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
                                   "processes": pids, "log_frames": log_frames,
                                   "log_file": str(out / sc.run.log_file)}
     else:
-        if ctrl is None:
-            problems.append("the controller wrote no results")
-        elif ctrl.get("exit_reason") != "finished":
-            problems.append(f"controller ended: {ctrl.get('exit_reason')}")
-        if emu.get("exit_reason") != "finished":
-            problems.append(f"emulator ended: {emu.get('exit_reason')}"
-                            + (f" ({emu['safe_state']['reason']})"
-                               if emu["safe_state"]["entered"] else ""))
         report = build_report(sc, str(spec), emu, ctrl, trace, pids, wall, problems)
         report["ended_by"] = ended_by or emu.get("exit_reason")
         report["log_file"] = str(out / sc.run.log_file)
@@ -422,8 +432,10 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
 
             report["plots"] = [str(p) for p in write_plots(sc, trace, out,
                                                            emu.get("estimates_series"))]
+    if "failed_side" not in report:
+        report["failed_side"] = None if report.get("passed") else failed_side(problems)
     report["exit_status"] = (2 if kids.signum is None and 2 in codes.values()
-                             else exit_status_for(kids.signum, bool(report.get("passed"))))
+                             else exit_status(report, kids.signum))
     write_json(out / REPORT_JSON, clean(report))
     return report
 

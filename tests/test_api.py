@@ -135,6 +135,6 @@ def test_ctrl_c_ends_an_in_process_run_with_its_records(tmp_path: Path) -> None:
     ended_by, passed, cycles = out.split()
     assert ended_by == "interrupted" and passed == "False" and int(cycles) < 600_000
     rep = Report.load(tmp_path / "run" / "report.json")
-    assert rep.problems[0] == "interrupted by SIGINT"
+    assert rep.problems[0] == "rig: interrupted by SIGINT"
     with np.load(tmp_path / "run" / "trace.npz") as z:
         assert z["t"].size == int(cycles)  # the trace so far, every row

@@ -113,7 +113,7 @@ def test_the_report_carries_the_datasheet_and_a_clipped_sensor_is_a_problem() ->
     first = next(d for _, fid, d, rx in e.frames if fid == p.encoder.frame_id and not rx)
     status = p.encoder.decode_dict(first)["EncoderStatus"]
     assert status == 3 and p.encoder.decode_dict(first)["RotorSpeed"] == 327.67
-    assert any(p.startswith("RotorSpeed left the DBC range in") for p in rep.problems)
+    assert any(p.startswith("bus: RotorSpeed left the DBC range in") for p in rep.problems)
     assert not rep.passed
     ok = run_in_process("pmsm_known", overrides=["run.duration_s=0.05"])
     assert ok["emulator"]["sensor_saturation"] == {}
@@ -126,7 +126,7 @@ def test_a_wrong_crc_on_every_command_is_named_with_its_evidence() -> None:
     rep = run_in_process("pmsm_known", overrides=[
         "run.duration_s=0.05", "run.startup_timeout_s=0.3", "run.peer_timeout_s=1",
         'faults=[{kind="wrong_crc", target="command"}]'])
-    (why,) = [p for p in rep.problems if p.startswith("emulator ended")]
+    (why,) = [p for p in rep.problems if p.startswith("controller: no controller answered")]
     assert "no controller answered within 0.3 s" in why
     n = rep["emulator"]["rx_counters"]["wrong_crc"]
     assert n > 0 and f"received: {n} frames with a wrong CRC (first " in why
@@ -145,7 +145,7 @@ def test_emulator_report_prints_a_one_line_verdict(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 1, r.stderr
     (line,) = r.stdout.strip().splitlines()
-    assert line.startswith("drive-hil: FAIL pmsm_known: emulator ended: no_controller")
+    assert line.startswith("drive-hil: FAIL pmsm_known: controller: no controller answered")
     assert "nothing received from a controller" in line and "report.json" in line
 
 
@@ -219,9 +219,9 @@ def test_a_controller_at_another_period_is_named() -> None:
     ctrl = {"emulator_period_s": 1e-3}
     emu = {"timing": {"VoltageCommand": {"frames": 100, "early": 0, "late": 90}}}
     problems = period_problems(sc, emu, ctrl)
-    assert problems[0] == ("the emulator announced a control period of 1 ms, the controller "
-                           "runs at 0.5 ms")
-    assert problems[1].startswith("90 of 100 command intervals were outside")
+    assert problems[0] == ("controller: the emulator announced a control period of 1 ms, "
+                           "the controller runs at 0.5 ms")
+    assert problems[1].startswith("controller: 90 of 100 command intervals were outside")
     assert period_problems(sc, {"timing": {}}, {"emulator_period_s": 5e-4}) == []
 
 

@@ -84,7 +84,7 @@ def test_a_stopped_run_keeps_its_records_and_says_why(tmp_path: Path, sig: str,
     assert not [p for p in rep["problems"] if "killed" in p], rep["problems"]
     assert res["seconds"] < 30.0  # bounded, merging included, on a loaded host too
     if sig != "timeout":
-        assert f"interrupted by {sig}" in rep["problems"]
+        assert f"rig: interrupted by {sig}" in rep["problems"]
     with np.load(tmp_path / "trace.npz") as z:
         assert z["t"].size == rep["cycles"]
     assert blf_frames(tmp_path / "frames.blf") == rep["emulator"]["log_frames"] > 0
@@ -115,7 +115,7 @@ def test_two_runs_on_one_group_name_the_second_sender(tmp_path: Path) -> None:
     for run in ("a", "b"):
         rep = report(tmp_path / run)
         assert rep["passed"] is False
-        assert any(p.startswith("another sender on axis 0") for p in rep["problems"]), \
+        assert any(p.startswith("bus: another sender on axis 0") for p in rep["problems"]), \
             rep["problems"]
 
 

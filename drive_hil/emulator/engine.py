@@ -262,6 +262,8 @@ class PythonEngine:
         if bar is not None:
             bar.close()
         node.final_state = x
+        # commands never received are the misses that did not come late
+        node.commands_lost = max(0, counts["misses"] - counts["late"])
         return n
 
 
@@ -553,6 +555,8 @@ class CompiledEngine:
         node.counters[p.STATUS], node.counters[p.TIMING] = status, timing
         node.missed_on_wire = missed_on_wire
         node.record_waits = st["record_waits"]
+        # commands never received are the misses that did not come late
+        node.commands_lost = max(0, node.counts["misses"] - node.counts["late"])
         rx = node.e2e[p.COMMAND]
         *statuses, lost, last, candidate = st["e2e"]
         for status, n in zip(E2EStatus, statuses, strict=True):
