@@ -58,6 +58,10 @@ class TimingConfig:
     timeout_cycles: int = field(default=3, metadata={"min": 1})
 
 
+#: run.busy_poll_us's default in lockstep (docs/performance.md: RTF 1.5 -> 2.1 at 0.1 ms)
+LOCKSTEP_BUSY_POLL_S = 50e-6
+
+
 @dataclass(frozen=True)
 class RunConfig:
     mode: str = field(default="lockstep", metadata=_choice("lockstep", "realtime"))
@@ -105,7 +109,9 @@ class RunConfig:
     #: drive-hil's lean links spin this long on a non-blocking receive before they sleep in
     #: the kernel: a lockstep round trip then pays no wake-up latency (measured in
     #: docs/performance.md). It costs CPU while the peer computes; 0 always sleeps.
-    busy_poll_us: float = field(default=0.0, metadata={"min": 0.0, "max": 100000.0})
+    #: None (the default): 50 us in lockstep, where each node only waits for the other, and
+    #: 0 in real time, where it would spin through most of every period
+    busy_poll_us: float | None = field(default=None, metadata={"min": 0.0, "max": 100000.0})
     #: the wire contract: "classic" (dbc/drive.dbc, 8-byte frames) or "fd" (dbc/drive_fd.dbc:
     #: one CAN FD SensorSample per sample and an FD command, bit rate switching on)
     frame_format: str = field(default="classic", metadata=_choice("classic", "fd"))
@@ -113,6 +119,12 @@ class RunConfig:
     #: (drive-hil wcrt --scenario, docs/timing.md); a real adapter is configured with its own
     bitrate: float = field(default=1_000_000.0, metadata=_pos() | {"max": 1_000_000.0})
     data_bitrate: float = field(default=5_000_000.0, metadata=_pos() | {"max": 16_000_000.0})
+
+    def busy_poll_s(self) -> float:
+        """``busy_poll_us`` in seconds, its default resolved by the mode."""
+        if self.busy_poll_us is not None:
+            return self.busy_poll_us * 1e-6
+        return LOCKSTEP_BUSY_POLL_S if self.mode == "lockstep" else 0.0
 
 
 @dataclass(frozen=True)

@@ -142,7 +142,7 @@ def _link(sc: Scenario, spec: BusSpec, lan: bool, role: str) -> Any:
         p = Protocol(sc.run.axis, frame_format=sc.run.frame_format)
         ids = p.emulator_rx_ids() if role == "emulator" else p.controller_rx_ids()
     return open_link(spec, lan=lan, axis=sc.run.axis, receive_ids=ids,
-                     fd=sc.run.frame_format == "fd", busy_poll_s=sc.run.busy_poll_us * 1e-6)
+                     fd=sc.run.frame_format == "fd", busy_poll_s=sc.run.busy_poll_s())
 
 
 def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,

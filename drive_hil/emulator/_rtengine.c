@@ -31,7 +31,10 @@
 enum { EV_DONE = 0, EV_FRAME = 1, EV_RAW = 2, EV_STATUS = 3, EV_SAFE = 4, EV_RESET = 5,
        EV_WRITE_ERROR = 6, EV_SEND_ERROR = 7, EV_CLIPPED = 8 };
 /* why the safe state was entered (EV_SAFE) */
-enum { SAFE_OVERCURRENT = 1, SAFE_OVERSPEED = 2, SAFE_WATCHDOG = 3 };
+enum { SAFE_OVERCURRENT = 1, SAFE_OVERSPEED = 2, SAFE_WATCHDOG = 3, SAFE_PEER_LOST = 4,
+       SAFE_INVALID = 5 };
+/* where run() resumes inside a lockstep cycle */
+enum { LS_START = 100, LS_OFFER, LS_WAIT, LS_TRIP, LS_AFTER_TRIP, LS_DONE };
 /* where run() resumes inside a tick */
 enum { PH_START = 0, PH_RECV, PH_TRIP, PH_RESET, PH_STATUS, PH_SENSORS, PH_END_OF_TICK,
        PH_FINISHED };
@@ -315,6 +318,10 @@ typedef struct {
   int fault, status_counter, timing_counter;
   double timing_values[MAX_SIGS], sim_time_max, missed_max, rx_errors_max;
   long long lost_base, rejected_base, rx_extra, missed_on_wire;
+  /* lockstep */
+  int lockstep, invalid_offers, matched;
+  long long command_timeout_ns, peer_timeout_ns, first_ns, offer_ns, reoffers, would_miss;
+  long long n_done;
   /* the frame handed to Python (EV_FRAME / EV_RAW) */
   uint8_t pending[4096];
   int n_pending, pending_flags;
@@ -478,6 +485,33 @@ static void take_command(Engine *e, double ts, const uint8_t *data, int n) {
   }
 }
 
+/* Lockstep: a command, taken as drive_hil.emulator.node.EmulatorNode._receive_command does
+ * for the sample of cycle k; 1 when it is the valid answer (its values in newest_cmd). */
+static int take_answer(Engine *e, double ts, const uint8_t *data, int n) {
+  double v[MAX_SIGS];
+  e->rx_total++;
+  e->heard_ns = mono_ns();
+  record_frame(e, ts, e->cmd.frame_id, data, n, 1, 0);
+  int bad = msg_check(&e->cmd, data, n, v);
+  if (bad) {
+    if (bad - 1 == R_WRONG_CRC) e2e_check(&e->e2e, 0, 0);
+    reject(e, bad - 1);
+    return 0;
+  }
+  int st = e2e_check(&e->e2e, (int)v[e->ci_counter], 1);
+  if (st == E2E_REPEATED || st == E2E_WRONGSEQUENCE) {
+    reject(e, R_E2E_SEQUENCE);
+    return 0;
+  }
+  long long d = seq_delta((long long)v[e->ci_answers], e->k % e->seq_modulo, e->seq_modulo);
+  if (d == 0) {
+    memcpy(e->newest_cmd, v, sizeof v);
+    return 1;
+  }
+  reject(e, d < 0 ? R_STALE : R_FUTURE);
+  return 0;
+}
+
 static int is_own_id(Engine *e, uint32_t id) {
   for (int i = 0; i < e->n_own; i++)
     if (e->own_ids[i] == id) return 1;
@@ -501,7 +535,11 @@ static int drain(Engine *e, long long until_ns) {
       return EV_RAW;
     }
     if (f.id == e->cmd.frame_id && !(f.flags & e->foreign_mask)) {
-      take_command(e, f.ts, f.data, f.len);
+      if (!e->lockstep) {
+        take_command(e, f.ts, f.data, f.len);
+        continue;
+      }
+      if (take_answer(e, f.ts, f.data, f.len)) return EV_DONE; /* the answer came */
       continue;
     }
     if (is_own_id(e, f.id) && !(f.flags & e->foreign_mask)) {
@@ -509,6 +547,7 @@ static int drain(Engine *e, long long until_ns) {
       reject(e, R_FOREIGN_SENDER);
       continue;
     }
+    e->heard_ns = mono_ns(); /* as the node's classifier: any frame but its own */
     memcpy(e->pending, f.data, (size_t)f.len);
     e->n_pending = f.len;
     e->pending_id = f.id;
@@ -628,8 +667,129 @@ static PyObject *event(int code, PyObject *payload) {
   return Py_BuildValue("(iN)", code, payload);
 }
 
+/* Lockstep (drive_hil.emulator.engine.PythonEngine.lockstep, step for step): for each cycle
+ * k publish sample k, wait for its answer (offered again after command_timeout; PEER_LOST
+ * after peer_timeout of silence; COMMAND_INVALID after watchdog offers answered by nothing
+ * valid), then integrate one period with the command held. */
+static PyObject *run_lockstep(Engine *e) {
+  for (;;) {
+    switch (e->phase) {
+    case LS_START: {
+      long long k = e->k;
+      if (k >= e->n) {
+        e->n_done = e->n;
+        e->phase = LS_DONE;
+        continue;
+      }
+      if (PyErr_CheckSignals() < 0) return NULL;
+      if (__atomic_load_n(&e->write_errno, __ATOMIC_ACQUIRE)) {
+        int err = e->write_errno;
+        return event(EV_WRITE_ERROR, Py_BuildValue("(iis)", err, e->write_which,
+                                                    strerror(err)));
+      }
+      double t = (double)k * e->plant.dt;
+      e->sim_time = t;
+      if (!k) {
+        e->phase = LS_TRIP;
+        continue;
+      }
+      if (k % e->status_every == 0 && send_status(e, t, e->state_running) < 0)
+        return event(EV_SEND_ERROR, Py_BuildValue("(is)", errno, strerror(errno)));
+      int clipped;
+      if (send_sensors(e, k % e->seq_modulo, t, &clipped) < 0)
+        return event(EV_SEND_ERROR, Py_BuildValue("(is)", errno, strerror(errno)));
+      e->first_ns = mono_ns();
+      e->invalid_offers = 0;
+      e->phase = LS_OFFER;
+      if (clipped) return event(EV_CLIPPED, Py_BuildValue("(id)", clipped, t));
+    }
+      /* fall through */
+    case LS_OFFER:
+      e->offer_ns = mono_ns();
+      e->phase = LS_WAIT;
+      /* fall through */
+    case LS_WAIT: {
+      int r = drain(e, e->offer_ns + e->command_timeout_ns);
+      if (r == EV_FRAME)
+        return event(EV_FRAME, Py_BuildValue("(dIy#id)", e->pending_ts, e->pending_id,
+                                             (const char *)e->pending, (Py_ssize_t)e->n_pending,
+                                             e->pending_flags, e->sim_time));
+      if (r == EV_RAW)
+        return event(EV_RAW, Py_BuildValue("(dy#d)", e->pending_ts, (const char *)e->pending,
+                                           (Py_ssize_t)e->n_pending, e->sim_time));
+      if (r == -2) {
+        if (PyErr_CheckSignals() < 0) return NULL;
+        continue;
+      }
+      if (r == -3) return PyErr_SetFromErrno(PyExc_OSError);
+      long long now = mono_ns();
+      if (r == EV_DONE) { /* the answer */
+        long long lat = now - e->first_ns;
+        dur_add(&e->latency, lat);
+        if (lat > e->period_ns) e->would_miss++; /* what a real-time run would miss */
+        apply_command(e, e->newest_cmd);
+        e->phase = LS_TRIP;
+        continue;
+      }
+      if (now - e->heard_ns >= e->peer_timeout_ns) {
+        e->commands_lost++;
+        e->safe = 1;
+        e->phase = LS_TRIP;
+        return event(EV_SAFE, Py_BuildValue("(id)", SAFE_PEER_LOST, 0.0));
+      }
+      if (e->heard_ns > e->offer_ns) { /* it answered, but nothing valid for this sample */
+        e->invalid_offers++;
+        if (e->invalid_offers >= e->watchdog) {
+          e->commands_lost++;
+          e->safe = 1;
+          e->phase = LS_TRIP;
+          return event(EV_SAFE, Py_BuildValue("(id)", SAFE_INVALID, (double)e->invalid_offers));
+        }
+      }
+      e->reoffers++;
+      int clipped;
+      if (send_sensors(e, e->k % e->seq_modulo, e->sim_time, &clipped) < 0)
+        return event(EV_SEND_ERROR, Py_BuildValue("(is)", errno, strerror(errno)));
+      e->phase = LS_OFFER;
+      if (clipped) return event(EV_CLIPPED, Py_BuildValue("(id)", clipped, e->sim_time));
+      continue;
+    }
+    case LS_TRIP:
+      e->phase = LS_AFTER_TRIP;
+      if (!e->safe) {
+        double cur[3];
+        plant_currents(&e->plant, e->x, cur);
+        double ip = fabs(cur[0]);
+        if (fabs(cur[1]) > ip) ip = fabs(cur[1]);
+        if (fabs(cur[2]) > ip) ip = fabs(cur[2]);
+        double sp = fabs(plant_speed(&e->plant, e->x));
+        if (ip > e->i_max || sp > e->w_max) {
+          e->safe = 1;
+          int why = ip > e->i_max ? SAFE_OVERCURRENT : SAFE_OVERSPEED;
+          return event(EV_SAFE, Py_BuildValue("(id)", why, why == SAFE_OVERCURRENT ? ip : sp));
+        }
+      }
+      /* fall through */
+    case LS_AFTER_TRIP:
+      if (e->safe) { /* lockstep: the run ends here */
+        e->n_done = e->k;
+        e->phase = LS_DONE;
+        continue;
+      }
+      advance(e, e->k);
+      e->k++;
+      e->phase = LS_START;
+      continue;
+    case LS_DONE:
+    default:
+      return event(EV_DONE, Py_BuildValue("(L)", e->n_done));
+    }
+  }
+}
+
 /* run(): ticks until something needs Python. Returns (event, payload). */
 static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
+  if (e->lockstep) return run_lockstep(e);
   for (;;) {
     switch (e->phase) {
     case PH_START:
@@ -977,6 +1137,13 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
       get_ll(c, "lost_base", &e->lost_base) < 0 || get_ll(c, "rejected_base", &e->rejected_base) < 0 ||
       get_ll(c, "missed_on_wire", &e->missed_on_wire) < 0)
     return -1;
+  double cmd_timeout, peer_timeout;
+  if (get_int(c, "lockstep", &e->lockstep) < 0 ||
+      get_double(c, "command_timeout_s", &cmd_timeout) < 0 ||
+      get_double(c, "peer_timeout_s", &peer_timeout) < 0)
+    return -1;
+  e->command_timeout_ns = (long long)nearbyint(cmd_timeout * 1e9);
+  e->peer_timeout_ns = (long long)(peer_timeout * 1e9);
   tv = PyDict_GetItemString(c, "timing_values");
   if (!tv || !PyTuple_Check(tv) || PyTuple_GET_SIZE(tv) != e->timing.nsig) {
     PyErr_SetString(PyExc_ValueError, "engine config: timing_values, one per signal");
@@ -1011,11 +1178,11 @@ static PyObject *Engine_start(Engine *e, PyObject *args) {
   e->no_new = 0;
   e->t0 = t0;
   e->due = t0;
-  e->k = 1;
+  e->k = e->lockstep ? 0 : 1;
   e->sent[0] = sent0;
   e->wall_to_clock = mono_ns() - (long long)nearbyint(wall_s() * 1e9);
   e->heard_ns = mono_ns();
-  e->phase = PH_START;
+  e->phase = e->lockstep ? LS_START : PH_START;
   if (!e->writer_running) {
     int r = pthread_create(&e->writer, NULL, writer_main, e);
     if (r) {
@@ -1103,7 +1270,7 @@ static PyObject *Engine_stats(Engine *e, PyObject *Py_UNUSED(ignored)) {
                                 "no_new_data", e->mon_no_new);
   return Py_BuildValue(
       "{s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:L,s:N,s:N,s:N,s:N,"
-      "s:d,s:L,s:i,s:L,s:L}",
+      "s:d,s:L,s:i,s:L,s:L,s:L,s:L,s:i}",
       "used", e->used, "late", e->late, "disabled", e->disabled, "saturated", e->saturated,
       "misses", e->misses, "emulator_misses", e->emulator_misses, "commands_lost",
       e->commands_lost, "tick_misses", e->tick_misses, "overrun_periods", e->overrun_periods,
@@ -1111,7 +1278,8 @@ static PyObject *Engine_stats(Engine *e, PyObject *Py_UNUSED(ignored)) {
       e->rx_total, "tx", e->tx, "own_echoes", e->w.own_echoes, "bad_frames", e->w.bad_frames,
       "heard_ns", e->heard_ns, "reasons", reasons, "first_reject_ns", first, "e2e", e2e,
       "monitor", mon, "last_cmd_t", e->last_cmd_t, "k", e->k, "safe", e->safe, "no_new",
-      e->no_new, "record_waits", e->record_waits);
+      e->no_new, "record_waits", e->record_waits, "reoffers", e->reoffers, "would_miss",
+      e->would_miss, "invalid_offers", e->invalid_offers);
 }
 
 /* durations(): (latency, tick lateness), each (count, max, bin counts): at the end only */
@@ -1407,5 +1575,7 @@ PyMODINIT_FUNC PyInit__rtengine(void) {
   PyModule_AddIntConstant(m, "SAFE_OVERCURRENT", SAFE_OVERCURRENT);
   PyModule_AddIntConstant(m, "SAFE_OVERSPEED", SAFE_OVERSPEED);
   PyModule_AddIntConstant(m, "SAFE_WATCHDOG", SAFE_WATCHDOG);
+  PyModule_AddIntConstant(m, "SAFE_PEER_LOST", SAFE_PEER_LOST);
+  PyModule_AddIntConstant(m, "SAFE_INVALID", SAFE_INVALID);
   return m;
 }

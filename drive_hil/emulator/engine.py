@@ -113,6 +113,16 @@ def run_realtime(node: EmulatorNode, x: tuple[float, ...], first: tuple[float, .
     return PythonEngine(node).run(x, first, first_sent_ns)
 
 
+def run_lockstep(node: EmulatorNode, x: tuple[float, ...], first: tuple[float, ...],
+                 first_sent_ns: int) -> int:
+    """Run the lockstep loop in the chosen engine; returns the periods run."""
+    choice = choose(node)
+    node.engine = choice
+    if choice.name == "compiled":
+        return CompiledEngine(node).run(x, first, first_sent_ns)
+    return PythonEngine(node).lockstep(x, first, first_sent_ns)
+
+
 # ----------------------------------------------------------------------------- Python
 
 
@@ -267,6 +277,87 @@ class PythonEngine:
         return n
 
 
+    # -- lockstep
+    def lockstep(self, x: tuple[float, ...], first: tuple[float, ...], sent_ns: int) -> int:
+        """The lockstep loop: publish sample k, await its answer, integrate one period."""
+        node = self.node
+        sc, dt = node.sc, node.dt
+        modulo = node.proto.seq_modulo
+        n = sc.cycles
+        status_every = max(1, round(sc.run.status_period_s / dt))
+        step = node.plant.stepper()
+        bar = node.progress_bar(n)
+        u = node._apply(first)
+        n_done = n
+        for k in range(n):
+            node.cycle = k
+            t = k * dt
+            node.sim_time = t
+            if k:
+                if k % status_every == 0:
+                    node._send_status(t)
+                node._send_sensors(k % modulo, x, t)
+                if node.wire.active:
+                    node._flush_delayed()
+                cmd = self._await_answer(k, x, t)
+                if cmd is not None:
+                    u = node._apply(cmd)
+            node._trip(x, t)
+            if node.state is node.S.SAFE_STATE:  # lockstep: the run ends here
+                n_done = k
+                break
+            x = node._advance(x, u, t, step)
+            node.cycle = k + 1  # periods recorded: an interruption from here keeps k + 1
+            if bar is not None and k & 255 == 0:
+                bar.update(256 if k else 1)
+        if bar is not None:
+            bar.close()
+        return n_done
+
+    def _await_answer(self, k: int, x: tuple[float, ...], t: float) -> tuple[float, ...] | None:
+        node = self.node
+        """Lockstep: the valid command answering sample k, however long the controller takes.
+
+        A sample whose answer has not come within ``run.command_timeout_s`` is offered again
+        (the same sample, new E2E counters; drive-hil's controller answers a repeated sample
+        with the answer it gave, so a slow or stopped controller changes nothing but the wall
+        time). Only total silence of ``run.peer_timeout_s`` (PEER_LOST), or
+        ``run.watchdog_periods`` offers answered by nothing valid (COMMAND_INVALID), end the
+        run in the safe state."""
+        clock, run = node.clock, node.sc.run
+        seq = k % node.proto.seq_modulo
+        timeout_ns = round(run.command_timeout_s * 1e9)
+        first_ns = clock.now_ns()
+        invalid_offers = 0
+        while True:
+            offer_ns = clock.now_ns()
+            cmd = node._receive_command(seq, offer_ns + timeout_ns)
+            now = clock.now_ns()
+            if cmd is not None:
+                lat = now - first_ns
+                node.latency.add(lat)
+                if lat > node.period_ns:  # what a real-time run at this period would miss
+                    node.counts["would_miss"] += 1
+                return cmd
+            if now - node.heard_ns >= run.peer_timeout_s * 1e9:
+                node.commands_lost += 1
+                node._enter_safe(t, node.F.PEER_LOST, f"the controller was silent for "
+                                 f"{run.peer_timeout_s:g} s (no frame at all)")
+                return None
+            if node.heard_ns > offer_ns:  # it answered, but nothing valid for this sample
+                invalid_offers += 1
+                if invalid_offers >= run.watchdog_periods:
+                    node.commands_lost += 1
+                    why = node.evidence()
+                    node._enter_safe(t, node.F.COMMAND_INVALID, f"no valid command answering "
+                                     f"sample {k} in {invalid_offers} offers"
+                                     + (f" ({why})" if why else ""))
+                    return None
+            node.counts["reoffers"] += 1
+            node._send_sensors(seq, x, t)
+
+
+
 # ----------------------------------------------------------------------------- compiled
 
 _REASONS = ("wrong_length", "wrong_crc", "out_of_range", "e2e_sequence", "stale_command",
@@ -292,7 +383,8 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
     sc, p, plant = node.sc, node.proto, node.plant
     link: Any = node.link
     cfg: dict[str, Any] = {"fd": link.fileno(), "fd_frames": int(p.fd),
-                           "foreign_mask": int(node.foreign)}
+                           "foreign_mask": int(node.foreign),
+                           "busy_poll_s": float(getattr(link, "busy_poll_s", 0.0))}
     if isinstance(link, mcast.McastLink):
         cfg.update(transport="udp", dest=(link.group, link.port), mp_head=mcast._HEAD,
                    mp_id=mcast._ID, mp_flags=mcast._FLAGS_STD, mp_data=mcast._DATA,
@@ -372,7 +464,8 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
                mon_abs_min=-1.0 if tm.abs_min_s is None else tm.abs_min_s,
                mon_abs_max=-1.0 if tm.abs_max_s is None else tm.abs_max_s,
                mon_timeout_cycles=float(tm.timeout_cycles),
-               e2e_max_delta=rx.max_delta_counter,
+               e2e_max_delta=rx.max_delta_counter, lockstep=int(sc.run.mode == "lockstep"),
+               command_timeout_s=sc.run.command_timeout_s, peer_timeout_s=sc.run.peer_timeout_s,
                e2e_last=-1 if rx.last_counter is None else rx.last_counter,
                e2e_candidate=-1 if rx.candidate is None else rx.candidate)
     return cfg
@@ -450,10 +543,10 @@ class CompiledEngine:
             node.link = link
             node.status_sender = None
             written = eng.close_records()
-            self._pull(final=True)
             rec = node.rec  # what the writer thread wrote, whatever ended the loop
             rec.frame_count += written[0]
             rec.row_count += written[1]
+            self._pull(final=True)
             if bar is not None:
                 bar.update(node.cycle)
                 bar.close()
@@ -510,6 +603,15 @@ class CompiledEngine:
             evidence = node.evidence()
             node._enter_safe(t, node.F.COMMAND_TIMEOUT, f"no valid command for {w} periods"
                              + (f" ({evidence})" if evidence else ""))
+        elif why == _compiled.SAFE_PEER_LOST:
+            p = node.sc.run.peer_timeout_s
+            node._enter_safe(t, node.F.PEER_LOST, f"the controller was silent for {p:g} s "
+                             "(no frame at all)")
+        elif why == _compiled.SAFE_INVALID:
+            evidence = node.evidence()
+            node._enter_safe(t, node.F.COMMAND_INVALID, f"no valid command answering sample "
+                             f"{round(t / node.dt)} in {int(value)} offers"
+                             + (f" ({evidence})" if evidence else ""))
         elif why == _compiled.SAFE_OVERCURRENT:
             node._enter_safe(t, node.F.OVERCURRENT,
                              f"phase current {value:.1f} A above {node.i_max:.1f} A")
@@ -544,7 +646,7 @@ class CompiledEngine:
         if not final:
             return
         node.final_state = x
-        node.cycle = st["k"] - 1
+        node.cycle = node.rec.rows_recorded()  # the periods recorded
         node.tx += st["tx"]
         p = node.proto
         enc, cur, status, timing, missed_on_wire = self.eng.counters()
@@ -555,8 +657,10 @@ class CompiledEngine:
         node.counters[p.STATUS], node.counters[p.TIMING] = status, timing
         node.missed_on_wire = missed_on_wire
         node.record_waits = st["record_waits"]
-        # commands never received are the misses that did not come late
-        node.commands_lost = max(0, node.counts["misses"] - node.counts["late"])
+        node.counts["reoffers"] += st["reoffers"]
+        node.counts["would_miss"] += st["would_miss"]
+        if node.sc.run.mode == "realtime":  # the misses that never came, not even late
+            node.commands_lost = max(0, node.counts["misses"] - node.counts["late"])
         rx = node.e2e[p.COMMAND]
         *statuses, lost, last, candidate = st["e2e"]
         for status, n in zip(E2EStatus, statuses, strict=True):

@@ -165,6 +165,7 @@ class EmulatorResult:
             "sensor_saturation": {k: {"samples": int(n), "first_at_s": round(t0, 9)}
                                   for k, (n, t0) in self.sensor_saturation.items()},
             "fault_reactions": {str(k): v for k, v in self.fault_reactions.items()},
+            "engine": self.engine,
         }
         if self.mode == "realtime":
             out["tick_jitter_us"] = {k: v for k, v in percentiles_us(self.tick_lateness_ns).items()
@@ -174,7 +175,6 @@ class EmulatorResult:
             # the commands that came after their deadline (commands.late)
             out["emulator_late_ticks"] = self.tick_misses
             out["commands"]["emulator_misses"] = self.emulator_misses
-            out["engine"] = self.engine
             out["overrun"] = self.overrun
             out["floor"] = self.floor
         return out
@@ -655,7 +655,9 @@ class EmulatorNode:
                 if gc_was:
                     gc.enable()
         else:
-            n_done = self._run_lockstep(x, first, sent_ns)
+            from drive_hil.emulator.engine import run_lockstep
+
+            n_done = run_lockstep(self, x, first, sent_ns)
         reason = "finished"
         if self.events and any(e["event"] == "safe_state" for e in self.events):
             reason = "safe_state" if self.state is self.S.SAFE_STATE else "finished"
@@ -693,81 +695,6 @@ class EmulatorNode:
         self.rec.row(self.plant.trace_row(t, x, u, t_l))
         new: tuple[float, ...] = step(x, self.plant.full_input(u, t_l))
         return new
-
-    def _run_lockstep(self, x: tuple[float, ...], first: tuple[float, ...], sent_ns: int) -> int:
-        sc, dt = self.sc, self.dt
-        modulo = self.proto.seq_modulo
-        n = sc.cycles
-        status_every = max(1, round(sc.run.status_period_s / dt))
-        step = self.plant.stepper()
-        bar = _progress(n, self.progress)
-        u = self._apply(first)
-        n_done = n
-        for k in range(n):
-            self.cycle = k
-            t = k * dt
-            self.sim_time = t
-            if k:
-                if k % status_every == 0:
-                    self._send_status(t)
-                self._send_sensors(k % modulo, x, t)
-                if self.wire.active:
-                    self._flush_delayed()
-                cmd = self._await_answer(k, x, t)
-                if cmd is not None:
-                    u = self._apply(cmd)
-            self._trip(x, t)
-            if self.state is self.S.SAFE_STATE:  # lockstep: the run ends here
-                n_done = k
-                break
-            x = self._advance(x, u, t, step)
-            self.cycle = k + 1  # periods recorded: an interruption from here keeps k + 1
-            if bar is not None and k & 255 == 0:
-                bar.update(256 if k else 1)
-        if bar is not None:
-            bar.close()
-        return n_done
-
-    def _await_answer(self, k: int, x: tuple[float, ...], t: float) -> tuple[float, ...] | None:
-        """Lockstep: the valid command answering sample k, however long the controller takes.
-
-        A sample whose answer has not come within ``run.command_timeout_s`` is offered again
-        (the same sample, new E2E counters; drive-hil's controller answers a repeated sample
-        with the answer it gave, so a slow or stopped controller changes nothing but the wall
-        time). Only total silence of ``run.peer_timeout_s`` (PEER_LOST), or
-        ``run.watchdog_periods`` offers answered by nothing valid (COMMAND_INVALID), end the
-        run in the safe state."""
-        clock, run = self.clock, self.sc.run
-        seq = k % self.proto.seq_modulo
-        timeout_ns = round(run.command_timeout_s * 1e9)
-        first_ns = clock.now_ns()
-        invalid_offers = 0
-        while True:
-            offer_ns = clock.now_ns()
-            cmd = self._receive_command(seq, offer_ns + timeout_ns)
-            now = clock.now_ns()
-            if cmd is not None:
-                lat = now - first_ns
-                self.latency.add(lat)
-                if lat > self.period_ns:  # what a real-time run at this period would miss
-                    self.counts["would_miss"] += 1
-                return cmd
-            if now - self.heard_ns >= run.peer_timeout_s * 1e9:
-                self.commands_lost += 1
-                self._enter_safe(t, self.F.PEER_LOST, f"the controller was silent for "
-                                 f"{run.peer_timeout_s:g} s (no frame at all)")
-                return None
-            if self.heard_ns > offer_ns:  # it answered, but nothing valid for this sample
-                invalid_offers += 1
-                if invalid_offers >= run.watchdog_periods:
-                    self.commands_lost += 1
-                    why = self.evidence()
-                    self._enter_safe(t, self.F.COMMAND_INVALID, f"no valid command answering "
-                                     f"sample {k} in {invalid_offers} offers"
-                                     + (f" ({why})" if why else ""))
-                    return None
-            self.counts["reoffers"] += 1
-            self._send_sensors(seq, x, t)
 
     def _result(self, exit_reason: str, n_done: int) -> EmulatorResult:
         now = self.clock.now_ns()

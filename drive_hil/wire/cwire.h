@@ -233,6 +233,9 @@ typedef struct {
   long long *echo_ns;
   long long echo_head, echo_tail;
   long long own_echoes, bad_frames;
+  /* spin this long on a non-blocking receive before sleeping in select (run.busy_poll_us):
+   * no wake-up latency in a lockstep round trip, at the cost of CPU */
+  long long busy_poll_ns;
 } Wire;
 
 typedef struct {
@@ -432,9 +435,12 @@ static int wire_passes(const Wire *w, const RxFrame *f) {
  * Returns 1 with *f (its data inside buf), 2 for a datagram laid out otherwise (all of buf,
  * length in f->len, for Python's decoder), 0 timed out, -2 a signal, -1 an error. */
 static int wire_next(Wire *w, uint8_t *buf, int cap, long long until_ns, RxFrame *f) {
+  long long spin_until = w->busy_poll_ns > 0 ? mono_ns() + w->busy_poll_ns : 0;
+  if (spin_until > until_ns) spin_until = until_ns;
   for (;;) {
     int got = wire_read(w, buf, cap, &f->ts);
     if (got == -2 || got == -1) return got;
+    if (got == 0 && spin_until && mono_ns() < spin_until) continue;
     if (got == 0) {
       int r = wire_wait(w, until_ns);
       if (r <= 0) return r;
@@ -578,6 +584,12 @@ static int wire_config(Wire *w, PyObject *c) {
                   &w->n_tail_classic) < 0 ||
         get_bytes(c, "mp_tail_fd", w->tail_fd, sizeof w->tail_fd, &w->n_tail_fd) < 0)
       return -1;
+  }
+  o = PyDict_GetItemString(c, "busy_poll_s");
+  if (o) {
+    double b = PyFloat_AsDouble(o);
+    if (PyErr_Occurred()) return -1;
+    w->busy_poll_ns = (long long)(b * 1e9);
   }
   w->echo_hash = PyMem_Calloc(ECHO_CAP, sizeof(uint64_t));
   w->echo_ns = PyMem_Calloc(ECHO_CAP, sizeof(long long));

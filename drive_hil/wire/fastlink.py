@@ -44,7 +44,8 @@ def layout(codec: Any) -> tuple[int, int, int, int, tuple[tuple[Any, ...], ...]]
 def link_config(link: mcast.McastLink | SocketcanLink) -> dict[str, Any]:
     """The C side's view of a lean link: its socket and, for udp_multicast, python-can's
     datagram layout piece by piece."""
-    cfg: dict[str, Any] = {"fd": link.fileno(), "fd_frames": int(link.fd)}
+    cfg: dict[str, Any] = {"fd": link.fileno(), "fd_frames": int(link.fd),
+                           "busy_poll_s": float(link.busy_poll_s)}
     if isinstance(link, mcast.McastLink):
         cfg.update(transport="udp", dest=(link.group, link.port), mp_head=mcast._HEAD,
                    mp_id=mcast._ID, mp_flags=mcast._FLAGS_STD, mp_data=mcast._DATA,
