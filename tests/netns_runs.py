@@ -131,6 +131,20 @@ def sigstop(out: Path, role: str) -> dict[str, object]:
     return {"exit": [a.returncode, b.returncode]}
 
 
+def overrun(out: Path) -> dict[str, object]:
+    """A real-time run at 2 kHz whose emulator is stopped for 50 ms once its loop runs: the
+    rig's own overrun (a host that stalls the emulator)."""
+    run = drive_hil(out, "run.control_period_s=5e-4", "plant.max_current_a=65", duration=2.0,
+                    scenario="pmsm_realtime")
+    pid = node_pid(run, "emulator")
+    wait_running(out, run)
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(0.05)
+    os.kill(pid, signal.SIGCONT)
+    _, err = run.communicate(timeout=120)
+    return {"exit": run.returncode, "stderr": err.decode()[-2000:]}
+
+
 def two_runs(out: Path) -> dict[str, object]:
     """Two runs started in one namespace on one group and axis."""
     a = drive_hil(out / "a", duration=1.0)
@@ -145,5 +159,5 @@ if __name__ == "__main__":
     out.mkdir(parents=True, exist_ok=True)
     args = sys.argv[3:]
     result = {"garbage": garbage, "logger": logger, "stop": stop, "sigstop": sigstop,
-              "two_runs": two_runs}[case](out, *args)  # type: ignore[operator]
+              "two_runs": two_runs, "overrun": overrun}[case](out, *args)  # type: ignore[operator]
     print(json.dumps(result))

@@ -149,10 +149,11 @@ def test_kill_emulator_the_controller_stops_and_run_fails_clearly(tmp_path: Path
                                             "--set", "run.peer_timeout_s=1.0"], tmp_path)
     r = subprocess.run([*netns.unshare_argv(), sys.executable, "-c", script],
                        capture_output=True, text=True, timeout=200, cwd=ROOT)
-    assert r.returncode == 1, r.stdout + r.stderr
+    # the emulator is the rig: its death is the rig's failure (exit 3), not the controller's
+    assert r.returncode == 3, r.stdout + r.stderr
     assert "emulator process was killed by SIGKILL" in r.stdout
     rep = json.loads((tmp_path / "report.json").read_text())
-    assert rep["passed"] is False
+    assert rep["passed"] is False and rep["failed_side"] == "rig"
     ctrl = json.loads((tmp_path / "controller.json").read_text())
     assert ctrl["exit_reason"] == "peer_lost"  # stopped commanding, exited by itself
 

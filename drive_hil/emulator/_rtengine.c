@@ -1324,74 +1324,6 @@ static PyObject *Engine_counters(Engine *e, PyObject *Py_UNUSED(ignored)) {
                        e->timing_counter, e->missed_on_wire);
 }
 
-/* step(x, u): one control period of the plant alone, for the tests against the Python
- * derivatives and steppers */
-static PyObject *Engine_step(Engine *e, PyObject *args) {
-  PyObject *x, *u;
-  if (!PyArg_ParseTuple(args, "OO", &x, &u)) return NULL;
-  int ns = plant_states(&e->plant), ni = plant_inputs(&e->plant) + 1;
-  double xs[5], us[4];
-  if (!PyTuple_Check(x) || PyTuple_GET_SIZE(x) != ns || !PyTuple_Check(u) ||
-      PyTuple_GET_SIZE(u) != ni) {
-    PyErr_SetString(PyExc_ValueError, "step: state or input of the wrong size");
-    return NULL;
-  }
-  for (int i = 0; i < ns; i++) xs[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(x, i));
-  for (int i = 0; i < ni; i++) us[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(u, i));
-  if (PyErr_Occurred()) return NULL;
-  if (e->plant.motor == MOTOR_PMSM) pmsm_step(&e->plant, xs, us);
-  else srm_step(&e->plant, xs, us);
-  PyObject *out = PyTuple_New(ns);
-  for (int i = 0; i < ns; i++) PyTuple_SET_ITEM(out, i, PyFloat_FromDouble(xs[i]));
-  return out;
-}
-
-/* pack(which, counter, values) and check(which, data): the C codecs, for the tests */
-static Msg *which_msg(Engine *e, const char *which) {
-  if (strcmp(which, "command") == 0) return &e->cmd;
-  if (strcmp(which, "encoder") == 0) return &e->enc;
-  if (strcmp(which, "currents") == 0 && !e->fd_frames) return &e->cur;
-  PyErr_Format(PyExc_ValueError, "no message %s", which);
-  return NULL;
-}
-
-static PyObject *Engine_pack(Engine *e, PyObject *args) {
-  const char *which;
-  int counter;
-  PyObject *vals;
-  if (!PyArg_ParseTuple(args, "siO!", &which, &counter, &PyTuple_Type, &vals)) return NULL;
-  Msg *m = which_msg(e, which);
-  if (!m) return NULL;
-  double v[MAX_SIGS] = {0};
-  uint8_t out[MAX_PAYLOAD];
-  if (PyTuple_GET_SIZE(vals) != m->nsig) {
-    PyErr_SetString(PyExc_ValueError, "pack: one value per signal");
-    return NULL;
-  }
-  for (int i = 0; i < m->nsig; i++) v[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(vals, i));
-  if (PyErr_Occurred()) return NULL;
-  int r = msg_pack(m, counter, v, out);
-  if (r < 0) {
-    PyErr_Format(PyExc_ValueError, "signal %d outside the DBC range", -1 - r);
-    return NULL;
-  }
-  return PyBytes_FromStringAndSize((const char *)out, m->length);
-}
-
-static PyObject *Engine_check(Engine *e, PyObject *args) {
-  const char *which, *data;
-  Py_ssize_t n;
-  if (!PyArg_ParseTuple(args, "sy#", &which, &data, &n)) return NULL;
-  Msg *m = which_msg(e, which);
-  if (!m) return NULL;
-  double v[MAX_SIGS];
-  int r = msg_check(m, (const uint8_t *)data, (int)(n > 4096 ? 4096 : n), v);
-  if (r) return Py_BuildValue("(sO)", REASON_NAMES[r - 1], Py_None);
-  PyObject *t = PyTuple_New(m->nsig);
-  for (int i = 0; i < m->nsig; i++) PyTuple_SET_ITEM(t, i, PyFloat_FromDouble(v[i]));
-  return Py_BuildValue("(sN)", "ok", t);
-}
-
 static PyMethodDef Engine_methods[] = {
     {"run", (PyCFunction)Engine_run, METH_NOARGS, "Tick until an event needs Python."},
     {"start", (PyCFunction)Engine_start, METH_VARARGS, "Arm the loop at tick 1."},
@@ -1406,9 +1338,6 @@ static PyMethodDef Engine_methods[] = {
     {"remember", (PyCFunction)Engine_remember, METH_VARARGS, "A datagram sent before."},
     {"request_reset", (PyCFunction)Engine_request_reset, METH_NOARGS, "A RESET_FAULT came."},
     {"counters", (PyCFunction)Engine_counters, METH_NOARGS, "The sensor frames' E2E counters."},
-    {"step", (PyCFunction)Engine_step, METH_VARARGS, "One period of the plant (tests)."},
-    {"pack", (PyCFunction)Engine_pack, METH_VARARGS, "The C codec's pack (tests)."},
-    {"check", (PyCFunction)Engine_check, METH_VARARGS, "The C codec's check (tests)."},
     {NULL, NULL, 0, NULL}};
 
 static PyTypeObject EngineType = {
@@ -1544,7 +1473,99 @@ static PyObject *io_floor(PyObject *self, PyObject *args) {
   return Py_BuildValue("(LLLi)", late_n, worst, got, on);
 }
 
+/* plant_step(motor, params, dt, substeps, x, u): one control period of the compiled plant
+ * (the engine's parameters in the engine's order), for the tests against the Python
+ * derivatives and steppers */
+static PyObject *plant_step(PyObject *self, PyObject *args) {
+  const char *motor;
+  PyObject *params, *x, *u;
+  double dt;
+  int substeps;
+  if (!PyArg_ParseTuple(args, "sOdiOO", &motor, &params, &dt, &substeps, &x, &u)) return NULL;
+  Plant p;
+  memset(&p, 0, sizeof p);
+  p.dt = dt;
+  p.substeps = substeps < 1 ? 1 : substeps;
+  p.h = dt / p.substeps;
+  p.h2 = 0.5 * p.h;
+  p.h6 = p.h / 6.0;
+  double j, shift;
+  if (strcmp(motor, "pmsm") == 0) {
+    p.motor = MOTOR_PMSM;
+    if (!PyArg_ParseTuple(params, "ddddddd", &p.n_p, &p.r_s, &p.l_d, &p.l_q, &p.psi, &p.b, &j))
+      return NULL;
+    p.ild = 1.0 / p.l_d; p.ilq = 1.0 / p.l_q; p.ij = 1.0 / j;
+    p.kt = 1.5 * p.n_p; p.dl = p.l_d - p.l_q;
+  } else {
+    p.motor = MOTOR_SRM;
+    if (!PyArg_ParseTuple(params, "dddddddddd", &p.n_r, &p.r, &p.psi_s, &p.a0, &p.a1, &p.a2,
+                          &p.a3, &p.b, &j, &shift))
+      return NULL;
+    p.pa0 = p.a0 * p.psi_s; p.pa1 = p.a1 * p.psi_s; p.pa2 = p.a2 * p.psi_s;
+    p.pa3 = p.a3 * p.psi_s;
+    p.d1 = p.n_r * p.pa1; p.d2 = 2.0 * p.n_r * p.pa2; p.d3 = 3.0 * p.n_r * p.pa3;
+    p.ij = 1.0 / j; p.sh1 = shift; p.sh2 = 2.0 * shift;
+  }
+  int ns = plant_states(&p), ni = plant_inputs(&p) + 1;
+  double xs[5], us[4];
+  if (!PyTuple_Check(x) || PyTuple_GET_SIZE(x) != ns || !PyTuple_Check(u) ||
+      PyTuple_GET_SIZE(u) != ni) {
+    PyErr_SetString(PyExc_ValueError, "plant_step: state or input of the wrong size");
+    return NULL;
+  }
+  for (int i = 0; i < ns; i++) xs[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(x, i));
+  for (int i = 0; i < ni; i++) us[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(u, i));
+  if (PyErr_Occurred()) return NULL;
+  if (p.motor == MOTOR_PMSM) pmsm_step(&p, xs, us);
+  else srm_step(&p, xs, us);
+  PyObject *out = PyTuple_New(ns);
+  for (int i = 0; i < ns; i++) PyTuple_SET_ITEM(out, i, PyFloat_FromDouble(xs[i]));
+  return out;
+}
+
+/* codec_pack(layout, counter, values) and codec_check(layout, data): the C codecs on a
+ * Codec's layout (drive_hil.wire.fastlink.layout), for the tests against the Python ones */
+static PyObject *codec_pack(PyObject *self, PyObject *args) {
+  PyObject *layout, *vals;
+  int counter;
+  Msg m;
+  if (!PyArg_ParseTuple(args, "OiO!", &layout, &counter, &PyTuple_Type, &vals)) return NULL;
+  if (get_msg(layout, "layout", &m) < 0) return NULL;
+  if (PyTuple_GET_SIZE(vals) != m.nsig) {
+    PyErr_SetString(PyExc_ValueError, "codec_pack: one value per signal");
+    return NULL;
+  }
+  double v[MAX_SIGS] = {0};
+  uint8_t out[MAX_PAYLOAD];
+  for (int i = 0; i < m.nsig; i++) v[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(vals, i));
+  if (PyErr_Occurred()) return NULL;
+  int r = msg_pack(&m, counter, v, out);
+  if (r < 0) {
+    PyErr_Format(PyExc_ValueError, "signal %d outside the DBC range", -1 - r);
+    return NULL;
+  }
+  return PyBytes_FromStringAndSize((const char *)out, m.length);
+}
+
+static PyObject *codec_check(PyObject *self, PyObject *args) {
+  PyObject *layout;
+  const char *data;
+  Py_ssize_t n;
+  Msg m;
+  if (!PyArg_ParseTuple(args, "Oy#", &layout, &data, &n)) return NULL;
+  if (get_msg(layout, "layout", &m) < 0) return NULL;
+  double v[MAX_SIGS];
+  int r = msg_check(&m, (const uint8_t *)data, (int)(n > MAX_PAYLOAD ? MAX_PAYLOAD + 1 : n), v);
+  if (r) return Py_BuildValue("(sO)", REASON_NAMES[r - 1], Py_None);
+  PyObject *t = PyTuple_New(m.nsig);
+  for (int i = 0; i < m.nsig; i++) PyTuple_SET_ITEM(t, i, PyFloat_FromDouble(v[i]));
+  return Py_BuildValue("(sN)", "ok", t);
+}
+
 static PyMethodDef module_methods[] = {
+    {"plant_step", plant_step, METH_VARARGS, "One period of the compiled plant (tests)."},
+    {"codec_pack", codec_pack, METH_VARARGS, "The C codec's pack (tests)."},
+    {"codec_check", codec_check, METH_VARARGS, "The C codec's check (tests)."},
     {"timer_floor", timer_floor, METH_VARARGS, "A bare clock_nanosleep tick loop."},
     {"io_floor", io_floor, METH_VARARGS, "The emulator's I/O per tick in C, with a partner."},
     {NULL, NULL, 0, NULL}};

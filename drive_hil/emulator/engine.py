@@ -373,9 +373,18 @@ def _message(codec: Any) -> tuple[int, int, int, int, tuple[tuple[Any, ...], ...
     return (codec.frame_id, codec.length, codec.counter_index, codec.index["E2E_CRC"], sigs)
 
 
+def plant_params(kind: str, par: Any) -> tuple[float, ...]:
+    """A parameter dataclass as the compiled plant takes it, in its order."""
+    from drive_hil.models.srm import PHASE_SHIFT
+
+    if kind == "pmsm":
+        return (float(par.n_p), par.r_s, par.l_d, par.l_q, par.psi_m, par.b, par.j)
+    return (float(par.n_r), par.r, par.psi_s, par.a0, par.a1, par.a2, par.a3, par.b, par.j,
+            PHASE_SHIFT)
+
+
 def engine_config(node: EmulatorNode) -> dict[str, Any]:
     """What the compiled engine needs of a node, its link and its plant (signals by name)."""
-    from drive_hil.models.srm import PHASE_SHIFT
     from drive_hil.timing import Durations
     from drive_hil.wire import mcast
     from drive_hil.wire.frames import FLAG_FD
@@ -420,13 +429,7 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
                seq_modulo=p.seq_modulo, seq_low_mask=p.seq_low_mask,
                status_saturated=node.status_saturated, speed_lo=speed_lo, speed_hi=speed_hi,
                cur_lo=cur_lo, cur_hi=cur_hi, own_ids=own)
-    par = plant.params
-    if sc.motor.kind == "pmsm":
-        params: tuple[float, ...] = (float(par.n_p), par.r_s, par.l_d, par.l_q, par.psi_m,
-                                     par.b, par.j)
-    else:
-        params = (float(par.n_r), par.r, par.psi_s, par.a0, par.a1, par.a2, par.a3, par.b,
-                  par.j, PHASE_SHIFT)
+    params = plant_params(sc.motor.kind, plant.params)
     ld = sc.load
     table = node.load._table
     cfg.update(motor=sc.motor.kind, params=params, dt=node.dt, substeps=sc.plant.substeps,
