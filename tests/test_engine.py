@@ -69,10 +69,10 @@ def test_compiled_srm_step_is_the_python_step_with_currents_reaching_zero_in_a_s
     for i in range(300):
         # small currents under a negative voltage: the diodes clamp them inside the step
         small = i % 2 == 0
-        x = tuple(rng.uniform(0.0, 0.3) if small else rng.uniform(0, 30) for _ in range(3)) + (
-            rng.uniform(-200, 200), rng.uniform(-7, 7))
-        u = tuple(rng.uniform(-300, -100) if small else rng.uniform(-300, 300)
-                  for _ in range(3)) + (rng.uniform(-20, 20),)
+        currents = [rng.uniform(0.0, 0.3) if small else rng.uniform(0, 30) for _ in range(3)]
+        volts = [rng.uniform(-300, -100) if small else rng.uniform(-300, 300) for _ in range(3)]
+        x = (*currents, rng.uniform(-200, 200), rng.uniform(-7, 7))
+        u = (*volts, rng.uniform(-20, 20))
         got = C.plant_step("srm", params, dt, substeps, x, u)
         assert got == fast(x, u)
         ref = srm.step(x, u, p, dt, substeps)
