@@ -314,11 +314,16 @@ def machine() -> dict[str, Any]:
             "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
-def run_all(quick: bool) -> dict[str, Any]:
+def run_all(quick: bool, loaded: bool = False, realtime_only: bool = False) -> dict[str, Any]:
+    if realtime_only:
+        res: dict[str, Any] = {"quick": quick, "machine": machine(), **realtime_section(quick)}
+        if loaded:
+            res["loaded"] = realtime_section(quick, burners=2)
+        return res
     reps = 3 if quick else 5
     periods = 20_000 if quick else 100_000
     gem_periods = 2_000 if quick else 10_000
-    res: dict[str, Any] = {"quick": quick, "machine": machine()}
+    res = {"quick": quick, "machine": machine()}
 
     pm = repeat(lambda: plant_pmsm_us(periods), reps)
     srm_s = repeat(lambda: plant_srm_us(periods // 2) or 0.0, reps)
@@ -383,18 +388,9 @@ def run_all(quick: bool) -> dict[str, Any]:
     for n in (1, 2, 4, 8):
         res["axes"][str(n)] = axes_run(GROUP, n, 0.05 if quick else 0.2)
 
-    rt_dur = 2.0 if quick else 10.0
-    res["realtime"] = {}
-    res["realtime_floor"] = {}
-    for hz in (1000, 2000, 5000, 10000):
-        floor = c_tick_floor(hz, rt_dur)  # the host's own floor, in the same run
-        res["realtime"][str(hz)] = realtime_run(GROUP, hz, rt_dur)
-        res["realtime_floor"][str(hz)] = floor["miss_rate"] if floor else None
-        res["realtime"][str(hz)]["floor"] = floor
-    res["realtime_floor_skipped"] = None if res["realtime_floor"]["1000"] is not None \
-        else c_program("tick")[1]
-    clean = [int(hz) for hz, r in res["realtime"].items() if r["deadline_misses"] == 0]
-    res["realtime_max_hz_without_miss"] = max(clean) if clean else None
+    res.update(realtime_section(quick))
+    if loaded:
+        res["loaded"] = realtime_section(quick, burners=2)
     n_frames = 200_000 if quick else 1_000_000
     an, rd = [], []
     with tempfile.TemporaryDirectory() as d:
@@ -411,6 +407,57 @@ def run_all(quick: bool) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------- 3. real time
 
+REALTIME_RATES = (2000, 5000, 10000, 20000)
+IO_GROUP, IO_PORT = "239.74.163.10", 43150
+
+
+def c_io_floor(hz: int, seconds: float) -> dict[str, Any] | None:
+    """bench/c/rtio.c: the emulator's I/O each tick in C against a partner (the I/O floor)."""
+    exe, _ = c_program("rtio")
+    if exe is None:
+        return None
+    out = subprocess.run([str(exe), str(hz), str(seconds), IO_GROUP, str(IO_PORT)],
+                         capture_output=True, text=True, timeout=600, check=True)
+    return dict(json.loads(out.stdout))
+
+
+def realtime_section(quick: bool, burners: int = 0) -> dict[str, Any]:
+    """Section 3 at each rate, in this launch: the bare C tick loop and the C I/O loop (the
+    floors), then the real-time scenario; ``burners`` CPU burners beside it (``--loaded``).
+    The target: the emulator late on at most 2x the I/O floor + 0.2 % of its ticks."""
+    rt_dur = 2.0 if quick else 10.0
+    procs = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(burners)]
+    out: dict[str, Any] = {"realtime": {}, "realtime_floor": {}, "realtime_io_floor": {},
+                           "overruns": {}, "burners": burners}
+    try:
+        for hz in REALTIME_RATES:
+            key = str(hz)
+            floor = c_tick_floor(hz, rt_dur)
+            io = c_io_floor(hz, rt_dur)
+            r = realtime_run(GROUP, hz, rt_dur)
+            r["floor"], r["io_floor"] = floor, io
+            io_rate = io["miss_rate"] if io else None
+            r["target_late_tick_rate"] = None if io_rate is None else 2 * io_rate + 0.002
+            r["meets_target"] = (None if io_rate is None
+                                 else r["late_tick_rate"] <= r["target_late_tick_rate"])
+            out["realtime"][key] = r
+            out["realtime_floor"][key] = floor["miss_rate"] if floor else None
+            out["realtime_io_floor"][key] = io_rate
+            out["overruns"][key] = r["overrun_periods"]
+            out["engine"] = r["engine"]
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    out["realtime_floor_skipped"] = (None if out["realtime_floor"][str(REALTIME_RATES[0])]
+                                     is not None else c_program("tick")[1])
+    # a rate is clean when neither side missed: no late command and no late tick of the rig
+    clean = [int(hz) for hz, r in out["realtime"].items()
+             if r["deadline_misses"] == 0 and r["emulator_late_ticks"] == 0]
+    out["realtime_max_hz_without_miss"] = max(clean) if clean else None
+    return out
+
+
 
 def realtime_run(spec: str, hz: int, duration_s: float) -> dict[str, Any]:
     """The real-time scenario at ``hz`` for ``duration_s``: timing figures only (the control
@@ -425,7 +472,10 @@ def realtime_run(spec: str, hz: int, duration_s: float) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as d:
         rep = run_scenario(sc, parse_spec(spec), Path(d), sets, lan=False, plots=False,
                            progress=False, wall_timeout_s=600)
+    emu = rep["emulator"]
     return {"miss_rate": rep["miss_rate"], "deadline_misses": rep["deadline_misses"],
+            "engine": {"emulator": emu["engine"], "controller": rep["controller"]["engine"]},
+            "overrun_periods": emu["overrun"]["periods"], "ended_by": rep["ended_by"],
             "latency_p50_us": rep["latency_us"]["p50"],
             "latency_p99_us": rep["latency_us"]["p99"],
             "latency_max_us": rep["latency_us"]["max"],
@@ -539,25 +589,9 @@ def tables(res: dict[str, Any]) -> str:
     for n, a in res["axes"].items():
         lines.append(f"| {n} | {a['cycles_per_s_per_axis']:.0f} | {a['cpu_s_per_axis_s']:.2f} "
                      f"| {a['bus_load']:.2f} | {_fmt(a.get('frames_per_node_per_cycle'))} |")
-    rt = res.get("realtime")
-    if rt:
-        lines += [
-            "",
-            "| real time, udp_multicast | commands late or missing | emulator late ticks "
-            "| bare C tick loop, late (floor) | latency p50 / p99 / max [us] "
-            "| tick jitter p99 / max [us] |",
-            "|---|---|---|---|---|---|",
-        ]
-        for hz, r in rt.items():
-            floor = (res.get("realtime_floor") or {}).get(hz)
-            lines.append(
-                f"| {int(hz) / 1000:g} kHz, {r['cycles']} cycles | {r['miss_rate']:.4f} | "
-                f"{_fmt(r.get('late_tick_rate'), '.4f')} | {_fmt(floor, '.4f')} | "
-                f"{_fmt(r['latency_p50_us'], '.0f')} / {_fmt(r['latency_p99_us'], '.0f')} / "
-                f"{_fmt(r['latency_max_us'], '.0f')} | {_fmt(r['jitter_p99_us'], '.0f')} / "
-                f"{_fmt(r['jitter_max_us'], '.0f')} |")
-        lines.append(f"| highest rate without a miss | "
-                     f"{_fmt(res.get('realtime_max_hz_without_miss'))} Hz | | | | |")
+    lines += realtime_table(res, "")
+    if res.get("loaded"):
+        lines += realtime_table(res["loaded"], f" beside {res['loaded']['burners']} CPU burners")
     ad = res.get("analyze_detail")
     if ad:
         lines += [
@@ -571,6 +605,41 @@ def tables(res: dict[str, Any]) -> str:
             f"**{res['analyze_frames_per_s'] / res['reader_frames_per_s']:.2f}** |",
         ]
     return "\n".join(lines) + "\n"
+
+
+def realtime_table(res: dict[str, Any], title: str) -> list[str]:
+    rt = res.get("realtime")
+    if not rt:
+        return []
+    eng = res.get("engine") or {}
+    emu_e, ctl_e = eng.get("emulator", {}), eng.get("controller", {})
+    lines = [
+        "",
+        f"Real time{title}: the emulator on the {emu_e.get('name')} engine "
+        f"({emu_e.get('sched')}), drive-hil's controller on the {ctl_e.get('name')} frame "
+        "path. Late: a tick woken more than one period after its deadline. Target: the "
+        "emulator late on at most 2x the C I/O floor + 0.2 % of its ticks.",
+        "",
+        f"| real time{title}, udp_multicast | emulator late ticks | C I/O floor, late "
+        "| bare C tick loop, late | target | rig overrun periods | commands late or "
+        "missing | latency p50 / p99 / max [us] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for hz, r in rt.items():
+        ok = r.get("meets_target")
+        lines.append(
+            f"| {int(hz) / 1000:g} kHz, {r['cycles']} cycles | "
+            f"{_fmt(r.get('late_tick_rate'), '.4f')} | "
+            f"{_fmt((res.get('realtime_io_floor') or {}).get(hz), '.4f')} | "
+            f"{_fmt((res.get('realtime_floor') or {}).get(hz), '.4f')} | "
+            f"{_fmt(r.get('target_late_tick_rate'), '.4f')} "
+            f"{'met' if ok else 'missed' if ok is not None else ''} | "
+            f"{_fmt(r.get('overrun_periods'))} | {r['miss_rate']:.4f} | "
+            f"{_fmt(r['latency_p50_us'], '.0f')} / {_fmt(r['latency_p99_us'], '.0f')} / "
+            f"{_fmt(r['latency_max_us'], '.0f')} |")
+    lines.append("| highest rate without a miss (the rig's late ticks count) | "
+                 f"{_fmt(res.get('realtime_max_hz_without_miss'))} Hz | | | | | | |")
+    return lines
 
 
 def write_doc(res: dict[str, Any]) -> None:
@@ -592,6 +661,10 @@ def main() -> int:
                     help="only section 4 on this bus, with and without run.receive_filters "
                          "(writes results/axes_<interface>.json)")
     ap.add_argument("--axes-duration", type=float, default=0.05, metavar="S")
+    ap.add_argument("--loaded", action="store_true",
+                    help="also section 3 beside two CPU burners (python -c 'while 1: pass')")
+    ap.add_argument("--realtime-only", action="store_true",
+                    help="only section 3 (with --loaded: both tables)")
     args = ap.parse_args()
     from drive_hil.errors import BusSpecError, LeakRefused
     from drive_hil.wire.bus import check_multicast_confined, parse_spec
@@ -624,9 +697,15 @@ def main() -> int:
         (RESULTS / f"axes_{axes_spec.interface}.json").write_text(json.dumps(res, indent=2) + "\n")
         print(axes_table(res))
         return 0
-    res = run_all(args.quick)
+    res = run_all(args.quick, loaded=args.loaded, realtime_only=args.realtime_only)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{args.name}.json").write_text(json.dumps(res, indent=2) + "\n")
+    if args.realtime_only:
+        lines = realtime_table(res, "")
+        if res.get("loaded"):
+            lines += realtime_table(res["loaded"], " beside 2 CPU burners")
+        print("\n".join(lines))
+        return 0
     if not args.no_doc:
         write_doc(res)
     print(tables(res))

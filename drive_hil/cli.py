@@ -157,6 +157,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default=None, metavar="FILE",
                    help="write here (default: standard output)")
 
+    p = sub.add_parser("doctor", help="what real time this host holds: timer and I/O floors",
+                       description="Measure this host's timer floor (a bare absolute-deadline "
+                       "sleep loop, compiled and Python, with and without SCHED_FIFO where "
+                       "permitted) and the I/O floor on udp_multicast (the emulator's I/O in "
+                       "C against a partner) at each rate, and print the rates a real-time run "
+                       "holds here (late on at most run.max_overrun_rate of the ticks).",
+                       epilog=EPILOG)
+    p.add_argument("--bus", default="udp_multicast:239.74.163.2",
+                   help="the bus of the I/O floor (udp_multicast: measured in a private "
+                        "namespace; other buses: the timer floor only)")
+    p.add_argument("--seconds", type=positive_float, default=1.0, metavar="S",
+                   help="seconds per measurement (default 1)")
+    p.add_argument("--rates", default="1000,2000,5000,10000,20000", metavar="HZ,...",
+                   help="control rates to measure (default 1, 2, 5, 10, 20 kHz)")
+    p.add_argument("--json", action="store_true", help="as JSON")
+
     from drive_hil.analysis.cli import add_parsers
 
     add_parsers(sub, EPILOG)
@@ -217,6 +233,8 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
         sc = load_scenario(args.scenario) if args.scenario is not None else None
         sys.stdout.write(write_dbc(sc, args.output))
         return 0
+    if args.command == "doctor":
+        return _doctor(args, argv)
     if args.command == "scenarios":
         from drive_hil.scenario import load_scenario, packaged_scenarios
 
@@ -270,6 +288,27 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     else:
         _print_summary(report, out, args.quiet)
     return int(report.get("exit_status", 0 if report.get("passed") else 1))
+
+
+def _doctor(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil import doctor, runner
+    from drive_hil.wire.bus import parse_spec
+
+    try:
+        rates = tuple(int(r) for r in args.rates.split(","))
+    except ValueError:
+        raise HilError(f"--rates {args.rates!r}: expected whole numbers of Hz, "
+                       "comma-separated") from None
+    if not rates or any(r <= 0 or r > 100_000 for r in rates):
+        raise HilError(f"--rates {args.rates!r}: each rate within 1..100000 Hz")
+    spec = parse_spec(args.bus)
+    io = spec.is_multicast
+    if io and runner.needs_namespace(spec, False):  # the I/O floor stays on this machine
+        return runner.reexec_in_namespace(_replace_bus(list(argv), str(spec)))
+    res = doctor.measure(rates, args.seconds, io=io)
+    res["bus"] = str(spec)
+    sys.stdout.write(dumps(res) + "\n" if args.json else doctor.as_text(res))
+    return 0
 
 
 def _replace_bus(argv: list[str], spec: str) -> list[str]:

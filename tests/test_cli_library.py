@@ -20,9 +20,9 @@ DRIVE_HIL = Path(sys.executable).parent / "drive-hil"
 needs_netns = pytest.mark.skipif(not netns.available(), reason="no private network namespace")
 
 
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("wheel")
+def _build_wheel(tmp_path_factory: pytest.TempPathFactory, env: dict[str, str] | None = None,
+                 name: str = "wheel") -> Path:
+    out = tmp_path_factory.mktemp(name)
     # build from a copy: setuptools writes build/ and *.egg-info beside the sources
     src = out / "src"
     subprocess.run(["git", "clone", "-q", "--no-hardlinks", str(ROOT), str(src)], check=True,
@@ -34,10 +34,70 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
             (src / rel).write_bytes((ROOT / rel).read_bytes())
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
                         "-w", str(out), str(src)],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=300,
+                       env={**os.environ, **(env or {})})
     assert r.returncode == 0, r.stderr[-2000:]
     (whl,) = out.glob("drive_hil-*.whl")
     return whl
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _build_wheel(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def wheel_without_compiler(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # a machine without a C compiler: the optional extensions fail to build, quietly
+    return _build_wheel(tmp_path_factory, {"CC": "/bin/false"}, "wheel-nocc")
+
+
+def _fresh_venv(wheel: Path, tmp_path: Path) -> tuple[Path, Path]:
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index",
+                        str(wheel)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    deps = [p for p in sys.path if p.endswith("site-packages")]
+    Path(site, "deps-from-the-test-env.pth").write_text("\n".join(deps) + "\n")
+    return venv, Path(site)
+
+
+def test_the_wheel_carries_the_compiled_engine_and_without_a_compiler_it_does_not(
+        wheel: Path, wheel_without_compiler: Path) -> None:
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert any(n.startswith("drive_hil/emulator/_rtengine.") and n.endswith(".so")
+               for n in names), sorted(names)
+    assert any(n.startswith("drive_hil/wire/_fastlink.") and n.endswith(".so") for n in names)
+    plain = set(zipfile.ZipFile(wheel_without_compiler).namelist())
+    assert not [n for n in plain if n.endswith(".so")]
+
+
+@pytest.mark.netns
+@needs_netns
+def test_without_a_compiler_it_runs_on_the_python_engine(wheel_without_compiler: Path,
+                                                         tmp_path: Path) -> None:
+    venv, _ = _fresh_venv(wheel_without_compiler, tmp_path)
+    exe = venv / "bin" / "drive-hil"
+    env = {k: v for k, v in os.environ.items() if k != "DRIVE_HIL_ENGINE"}
+    run = subprocess.run([str(exe), "run", "pmsm_seed", "--json", "--no-plots", "--out",
+                          str(tmp_path / "run"), "--set", "run.duration_s=0.3"],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
+    assert run.returncode == 0, run.stderr[-2000:]
+    rep = json.loads(run.stdout)
+    assert rep["passed"] is True
+    for side in ("emulator", "controller"):
+        e = rep[side]["engine"]
+        assert e["name"] == "python" and "not built" in e["reason"], e
+    doc = subprocess.run([str(exe), "doctor", "--json", "--seconds", "0.05", "--rates", "1000"],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
+    assert doc.returncode == 0, doc.stderr[-2000:]
+    res = json.loads(doc.stdout)
+    assert res["engine"]["compiled_built"] is False
+    assert res["engine"]["real_time_runs_on"] == "python"
 
 
 def test_the_wheel_ships_the_dbc_the_scenarios_and_one_package(wheel: Path) -> None:

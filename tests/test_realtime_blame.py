@@ -70,8 +70,10 @@ class ScriptedController:
 
 
 def test_a_late_emulator_tick_is_not_counted_against_the_controller() -> None:
+    # the blame alone: the rig may overrun as often as it likes here (the next test judges it)
     sc = load_scenario("scenarios/pmsm_realtime.toml", ["run.duration_s=0.5",
-                                                        "run.watchdog_periods=2"])
+                                                        "run.watchdog_periods=2",
+                                                        "run.max_overrun_rate=1"])
     clock = SimClock()
     period_ns = round(sc.run.control_period_s * 1e9)
     link = ScriptedController(clock, period_ns, every=7)
@@ -83,6 +85,20 @@ def test_a_late_emulator_tick_is_not_counted_against_the_controller() -> None:
     assert s["commands"]["deadline_misses"] == 0 and s["commands"]["lost"] == 0
     assert s["commands"]["emulator_misses"] > 0  # the samples it published late
     assert not res.safe_state["entered"]  # the watchdog saw every command
+    # every late wake-up re-phased to wall time and was counted as the rig's
+    assert s["overrun"]["events"] == s["emulator_late_ticks"]
+    assert s["overrun"]["periods"] >= s["overrun"]["events"]
+
+
+def test_a_rig_late_on_a_seventh_of_its_ticks_ends_as_its_own_verdict() -> None:
+    sc = load_scenario("scenarios/pmsm_realtime.toml", ["run.duration_s=0.5"])
+    clock = SimClock()
+    link = ScriptedController(clock, round(sc.run.control_period_s * 1e9), every=7)
+    res = motors.emulator_node(sc, link, clock=clock).run()  # type: ignore[arg-type]
+    s = res.summary()
+    assert res.exit_reason == "rig_overrun" and res.cycles == sc.cycles
+    assert s["overrun"]["rate"] > sc.run.max_overrun_rate
+    assert s["commands"]["deadline_misses"] == 0  # nothing of it is the controller's
 
 
 def test_a_late_controller_is_still_counted() -> None:

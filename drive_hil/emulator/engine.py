@@ -37,7 +37,7 @@ from drive_hil.wire.e2e import E2EStatus
 EmulatorNode = Any
 
 try:  # the optional extension
-    from drive_hil.emulator import _rtengine as _compiled
+    import drive_hil.emulator._rtengine as _compiled
 except ImportError as exc:  # no compiler at install time: the Python engine
     _compiled = None  # type: ignore[assignment]
     _IMPORT_ERROR = str(exc)

@@ -622,7 +622,7 @@ class EmulatorNode:
 
         with RigPriority(self.sc.run.rig_priority) as rig:
             self.sched = rig.sched
-            if self.sc.run.floor_s > 0:
+            if self.sc.run.floor_s > 0 and isinstance(self.clock, MonotonicClock):
                 # the host's timer floor at this rate and priority, beside the run's own
                 self.floor = timer_floor(1.0 / self.dt, self.sc.run.floor_s)
             return self._run_started(x)

@@ -22,7 +22,7 @@ from drive_hil.wire.frames import FLAG_EXTENDED, Frame
 from drive_hil.wire.socketcan import SocketcanLink
 
 try:
-    from drive_hil.wire import _fastlink
+    import drive_hil.wire._fastlink as _fastlink
 except ImportError:  # built without a compiler: the Python links
     _fastlink = None  # type: ignore[assignment]
 
