@@ -202,3 +202,42 @@ def test_the_timer_floor_measures_something() -> None:
     assert floor["ticks"] == 50 and 0 <= floor["late"] <= 50
     assert floor["loop"] == ("compiled" if C is not None else "python")
     assert math.isfinite(floor["worst_late_us"])
+
+
+# ----------------------------------------------------------------------------- echo windows
+
+
+def test_an_echo_delayed_past_thousands_of_frames_is_still_the_nodes_own() -> None:
+    """The own-echo window is bounded by time, not by count: a loaded host delays echoes
+    (here 5000 frames behind), it does not make them someone else's."""
+    from drive_hil.wire.frames import SentFrames
+
+    sent = SentFrames()
+    frames = [(0x200, i.to_bytes(8, "little")) for i in range(5000)]
+    for fid, data in frames:
+        sent.add(fid, data)
+    assert all(sent.sent(fid, data) for fid, data in frames)  # in order, however late
+    assert not sent.sent(0x200, (7).to_bytes(8, "little"))  # each echo is taken once
+    assert not sent.sent(0x200, b"\xff" * 8)  # never sent: another sender's
+
+
+@needs_netns
+@pytest.mark.netns
+@pytest.mark.slow
+def test_beside_two_burners_latency_stays_within_the_run_and_no_echo_is_a_second_sender(
+        tmp_path: Path) -> None:
+    burners = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(2)]
+    try:
+        rep = _run(tmp_path, "pmsm_realtime", os.environ.get("DRIVE_HIL_ENGINE", "auto"),
+                   "run.duration_s=1", "run.control_period_s=2e-4",
+                   "criteria.miss_rate=1", "criteria.safe_state_allowed=true",
+                   "plant.max_current_a=65", "run.max_overrun_rate=1")
+    finally:
+        for p in burners:
+            p.kill()
+            p.wait()
+    assert rep["cycles"] == 5000, rep["_out"][-2000:]
+    assert rep["latency_us"]["max"] <= rep["wall_time_s"] * 1e6
+    assert rep["emulator"]["rx_counters"]["foreign_sender"] == 0
+    assert rep["controller"]["rx_rejected"]["foreign_sender"] == 0
+    assert not [p for p in rep["problems"] if "another sender" in p], rep["problems"]

@@ -68,8 +68,9 @@ def test_python_can_logger_on_the_group_records_every_frame(tmp_path: Path) -> N
 
 @pytest.mark.netns
 @needs_netns
+# a wall timeout is the run's own limit, not a verdict on the controller: the rig's (exit 3)
 @pytest.mark.parametrize(("sig", "status"), [("SIGINT", 130), ("SIGTERM", 143),
-                                             ("timeout", 1)])
+                                             ("timeout", 3)])
 def test_a_stopped_run_keeps_its_records_and_says_why(tmp_path: Path, sig: str,
                                                       status: int) -> None:
     res = inside("stop", tmp_path, sig)

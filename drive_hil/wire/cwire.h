@@ -39,7 +39,7 @@
 #define CANFD_BRS 0x01
 #define E2E_MODULO 15
 #define ECHO_CAP 65536 /* power of two */
-#define ECHO_WINDOW_NS 2000000000LL
+#define ECHO_WINDOW_NS 30000000000LL /* a stalled node sends nothing: its echoes wait in order */
 
 /* reject reasons counted here, in drive_hil.emulator.node.RxCounters' names */
 enum { R_WRONG_LENGTH = 0, R_WRONG_CRC, R_OUT_OF_RANGE, R_E2E_SEQUENCE, R_STALE, R_FUTURE,
@@ -434,7 +434,21 @@ static int wire_passes(const Wire *w, const RxFrame *f) {
 /* The next frame before `until_ns`: own echoes dropped, frames outside the filter skipped.
  * Returns 1 with *f (its data inside buf), 2 for a datagram laid out otherwise (all of buf,
  * length in f->len, for Python's decoder), 0 timed out, -2 a signal, -1 an error. */
+static int wire_next_unlocked(Wire *w, uint8_t *buf, int cap, long long until_ns,
+                              RxFrame *f);
+
+/* wire_next without the GIL: other Python threads (a node in the same process, a logger) run
+ * while this one waits or spins; it touches no Python object */
 static int wire_next(Wire *w, uint8_t *buf, int cap, long long until_ns, RxFrame *f) {
+  int r;
+  Py_BEGIN_ALLOW_THREADS
+  r = wire_next_unlocked(w, buf, cap, until_ns, f);
+  Py_END_ALLOW_THREADS
+  return r;
+}
+
+static int wire_next_unlocked(Wire *w, uint8_t *buf, int cap, long long until_ns,
+                              RxFrame *f) {
   long long spin_until = w->busy_poll_ns > 0 ? mono_ns() + w->busy_poll_ns : 0;
   if (spin_until > until_ns) spin_until = until_ns;
   for (;;) {

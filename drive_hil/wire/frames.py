@@ -181,30 +181,45 @@ def as_link(bus: can.BusABC | FrameLink, fd: bool = False) -> FrameLink:
 
 
 class SentFrames:
-    """The last frames a node sent, to tell its own frames looped back (udp_multicast echoes
-    every datagram to every local member) from frames with its IDs that another node sent: a
-    second emulator or controller on the same axis."""
+    """The frames a node sent and has not seen come back, to tell its own frames looped back
+    (udp_multicast echoes every datagram to every local member, in send order) from frames with
+    its IDs that another node sent: a second emulator or controller on the same axis. Bounded
+    by time, not by count (a loaded host delays the echoes, it does not reorder them): an echo
+    retires every older entry, and an entry older than ``window_s`` goes."""
 
-    __slots__ = ("_counts", "_order")
+    __slots__ = ("_counts", "_order", "window_s")
 
-    def __init__(self, size: int = 512) -> None:
+    def __init__(self, window_s: float = 30.0) -> None:
         from collections import deque
 
-        self._order: Any = deque(maxlen=size)
+        self.window_s = window_s
+        self._order: Any = deque()
         self._counts: dict[tuple[int, bytes], int] = {}
 
+    def _drop_oldest(self) -> None:
+        _, old = self._order.popleft()
+        n = self._counts[old] - 1
+        if n:
+            self._counts[old] = n
+        else:
+            del self._counts[old]
+
     def add(self, can_id: int, data: bytes) -> None:
-        order, counts = self._order, self._counts
-        if len(order) == order.maxlen:
-            old = order[0]
-            n = counts[old] - 1
-            if n:
-                counts[old] = n
-            else:
-                del counts[old]
+        now = time.monotonic()
+        order = self._order
+        while order and (now - order[0][0] > self.window_s or len(order) >= 1 << 17):
+            self._drop_oldest()
         key = (can_id, data)
-        order.append(key)
-        counts[key] = counts.get(key, 0) + 1
+        order.append((now, key))
+        self._counts[key] = self._counts.get(key, 0) + 1
 
     def sent(self, can_id: int, data: bytes) -> bool:
-        return (can_id, data) in self._counts
+        key = (can_id, data)
+        if key not in self._counts:
+            return False
+        while self._order:  # in send order: this one and the older ones are done with
+            _, old = self._order[0]
+            self._drop_oldest()
+            if old == key:
+                break
+        return True

@@ -36,6 +36,9 @@ from drive_hil.wire.frames import (
 )
 
 DEFAULT_PORT = 43113  # python-can's udp_multicast default
+#: how long a sent datagram waits for its loopback echo, and how many may wait
+ECHO_WINDOW_S = 30.0
+ECHO_CAP = 65536
 
 
 def _key(name: str) -> bytes:
@@ -138,9 +141,10 @@ class McastLink:
         self.busy_poll_s = busy_poll_s
         self.bad_datagrams = 0
         self.own_echoes = 0
-        # the kernel loops every datagram back to every member, the sender too: the last ones
-        # sent, byte for byte (each carries its own timestamp), are dropped before decoding
-        self._sent: dict[bytes, None] = {}
+        # the kernel loops every datagram back to every member, the sender too, in send order:
+        # the ones sent and not yet seen again, byte for byte (each carries its own timestamp),
+        # are dropped before decoding; an echo retires every older entry (lost on the way)
+        self._sent: dict[bytes, float] = {}
         self._ids: frozenset[int] | None = None
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -165,19 +169,31 @@ class McastLink:
         return self.sock.fileno()
 
     def send(self, can_id: int, data: bytes) -> None:
-        datagram = pack_frame(can_id, data, time.time(), self.fd and len(data) > 8)
+        now = time.time()
+        datagram = pack_frame(can_id, data, now, self.fd and len(data) > 8)
         sent = self._sent
-        sent[datagram] = None
-        if len(sent) > 64:
+        sent[datagram] = now
+        # bounded by time (a node stalled for seconds sends nothing meanwhile) and memory
+        while sent and (len(sent) > ECHO_CAP or now - next(iter(sent.values())) > ECHO_WINDOW_S):
             del sent[next(iter(sent))]
         self.sock.sendto(datagram, self._dest)
+
+    def _own_echo(self, datagram: bytes) -> bool:
+        sent = self._sent
+        if datagram not in sent:
+            return False
+        while True:  # in send order: this one and the older ones are done with
+            key = next(iter(sent))
+            del sent[key]
+            if key == datagram:
+                return True
 
     def recv(self, timeout: float | None) -> Frame | None:
         rx = self._rx
         rx.start(timeout)
         while (got := rx.next()) is not None:
             datagram, anc = got
-            if datagram in self._sent:
+            if self._own_echo(datagram):
                 self.own_echoes += 1
                 continue
             frame = unpack_frame(datagram, kernel_timestamp(anc))
