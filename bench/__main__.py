@@ -30,8 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
 DOC = ROOT / "docs" / "performance.md"
 GROUP = "udp_multicast:239.74.163.2"
-#: the lockstep loop measured with the lean links' busy-poll receive too
-BUSY_POLL_US = 200.0
+#: the lockstep loop measured with a blocking receive too (the default busy-polls 50 us)
+BUSY_POLL_US = 0.0
 
 
 def stats(samples: list[float]) -> dict[str, float]:
@@ -560,19 +560,20 @@ def tables(res: dict[str, Any]) -> str:
         f"| plain `socket`-module echo, two processes | "
         f"{_fmt(res.get('raw_echo_cycles_per_s'), '.0f')} |",
         f"| bare python-can echo, two processes | {_fmt(res['echo_cycles_per_s'], '.0f')} |",
-        f"| drive-hil lockstep, seed scenario | {_fmt(res['lockstep_cycles_per_s'], '.0f')} |",
+        f"| drive-hil lockstep, seed scenario (default: busy-poll 50 us) | "
+        f"{_fmt(res['lockstep_cycles_per_s'], '.0f')} |",
         f"| **lockstep / python-can echo** | **{_fmt(res['lockstep_vs_echo'], '.2f')}** |",
-        f"| drive-hil lockstep, busy-poll receive "
-        f"({_fmt(res['loop_detail'].get('busy_poll_us'), '.0f')} us) | "
+        f"| drive-hil lockstep, run.busy_poll_us = "
+        f"{_fmt(res['loop_detail'].get('busy_poll_us'), '.0f')} (blocking receive) | "
         f"{_fmt(res.get('lockstep_busy_poll_cycles_per_s'), '.0f')} |",
-        f"| **lockstep busy-poll / python-can echo** | "
+        f"| **lockstep blocking / python-can echo** | "
         f"**{_fmt(res.get('lockstep_busy_poll_vs_echo'), '.2f')}** |",
         f"| echo with the protocol's frame count (2 out, 1 back) | "
         f"{_fmt(res['echo_2to1_cycles_per_s'], '.0f')} |",
         f"| lockstep / 2:1 echo | {_fmt(res['lockstep_vs_echo_2to1'], '.2f')} |",
-        f"| real-time factor at 0.1 ms (blocking / busy-poll) | "
+        f"| real-time factor at 0.1 ms (default / blocking) | "
         f"{_fmt(res['rtf_at_0p1ms'], '.2f')} / {_fmt(res.get('rtf_at_0p1ms_busy_poll'), '.2f')} |",
-        f"| CPU s of both nodes per simulated s (blocking / busy-poll) | "
+        f"| CPU s of both nodes per simulated s (default / blocking) | "
         f"{_fmt(res.get('lockstep_cpu_per_sim_s'), '.2f')} / "
         f"{_fmt(res.get('lockstep_busy_poll_cpu_per_sim_s'), '.2f')} |",
         "",

@@ -7,7 +7,7 @@ last block written. :func:`finalize` turns them into the run's log (python-can's
 the extension: BLF, ASC, MF4, ...) and ``trace.npz``, chunk by chunk, and removes them.
 
 Spool formats (little endian): a frame is ``<d I B B 64s``: timestamp [s], CAN ID, payload
-length, flags (bit 0: received, bit 1: FD), payload; the trace spool starts with a line of
+length, flags (bit 0: received, bit 1: FD, bit 2: extended ID), payload; the trace spool starts with a line of
 column names and holds float64 rows.
 """
 
@@ -31,7 +31,9 @@ _FRAME = struct.Struct("<dIBB64s")
 FRAME_DTYPE = np.dtype([("ts", "<f8"), ("id", "<u4"), ("len", "u1"), ("flags", "u1"),
                         ("data", "V64")])
 assert FRAME_DTYPE.itemsize == _FRAME.size
-RX, FD = 1, 2
+RX, FD, EXTENDED = 1, 2, 4
+#: the logs' channel: python-can's 0, which BLF and ASC show as CAN 1 (CANoe's first channel)
+LOG_CHANNEL = 0
 
 
 class RecordError(HilError):
@@ -50,7 +52,8 @@ class MemoryRecorder:
         self.frames: list[tuple[float, int, bytes, bool]] = []
         self.rows: list[tuple[float, ...]] = []
 
-    def frame(self, ts: float, can_id: int, data: bytes, is_rx: bool) -> None:
+    def frame(self, ts: float, can_id: int, data: bytes, is_rx: bool,
+              extended: bool = False) -> None:
         self.frames.append((ts, can_id, data, is_rx))
 
     def row(self, values: tuple[float, ...]) -> None:
@@ -58,17 +61,6 @@ class MemoryRecorder:
 
     def rows_recorded(self) -> int:
         return len(self.rows)
-
-    def add_block(self, frames: bytes, rows: bytes, n_rows: int) -> None:
-        """Frames in the spool format and float64 rows (the compiled engine's records)."""
-        if frames:
-            for r in np.frombuffer(frames, dtype=FRAME_DTYPE):
-                n = int(r["len"])
-                self.frames.append((float(r["ts"]), int(r["id"]), bytes(r["data"])[:n],
-                                    bool(r["flags"] & RX)))
-        if n_rows:
-            arr = np.frombuffer(rows, dtype="<f8").reshape(n_rows, -1)
-            self.rows.extend(tuple(float(v) for v in row) for row in arr)
 
     def trace(self) -> dict[str, np.ndarray]:
         arr = np.array(self.rows, dtype=np.float64).reshape(-1, len(self.trace_names))
@@ -103,8 +95,10 @@ class StreamRecorder:
         except OSError as exc:
             raise _io_error(out, exc) from exc
 
-    def frame(self, ts: float, can_id: int, data: bytes, is_rx: bool) -> None:
-        self._frames += _FRAME.pack(ts, can_id, len(data), RX if is_rx else 0, data)
+    def frame(self, ts: float, can_id: int, data: bytes, is_rx: bool,
+              extended: bool = False) -> None:
+        flags = (RX if is_rx else 0) | (EXTENDED if extended else 0)
+        self._frames += _FRAME.pack(ts, can_id, len(data), flags, data)
         self._n_frames += 1
         if self._n_frames >= self.block:
             self._flush_frames()
@@ -120,26 +114,6 @@ class StreamRecorder:
         self._n_rows += 1
         if self._n_rows >= self.block:
             self._flush_rows()
-
-    def add_block(self, frames: bytes, rows: bytes, n_rows: int) -> None:
-        """Frames already in the spool format and float64 rows (the compiled engine's
-        records): written as they are, after what this recorder holds."""
-        if frames:
-            if self._n_frames:
-                self._flush_frames()
-            try:
-                self._ff.write(frames)
-            except OSError as exc:
-                raise _io_error(self.frames_path, exc) from exc
-            self.frame_count += len(frames) // _FRAME.size
-        if n_rows:
-            if self._n_rows:
-                self._flush_rows()
-            try:
-                self._tf.write(rows)
-            except OSError as exc:
-                raise _io_error(self.trace_path, exc) from exc
-            self.row_count += n_rows
 
     def _flush_frames(self) -> None:
         try:
@@ -188,7 +162,8 @@ def read_trace_spool(path: Path) -> dict[str, np.ndarray]:
     return {k: arr[:, i].copy() for i, k in enumerate(names)}
 
 
-def finalize(out: Path, log_file: str, channel: int | str = 1, chunk: int = 1 << 16) -> int:
+def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
+             chunk: int = 1 << 16) -> int:
     """Turn the spools of ``out`` into ``log_file`` and ``trace.npz`` and remove them; returns
     the frames written. Chunks of ``chunk`` frames are sorted by time with a carry of the last
     second, so memory stays bounded and frames a node recorded slightly out of order (kernel
@@ -233,7 +208,8 @@ def _log_rows(logger: Any, rows: np.ndarray, channel: int | str) -> int:
         fd = bool(r["flags"] & FD) or n > 8
         logger.on_message_received(can.Message(
             timestamp=float(r["ts"]), arbitration_id=int(r["id"]), data=bytes(r["data"])[:n],
-            is_extended_id=False, is_rx=bool(r["flags"] & RX), channel=channel, is_fd=fd,
+            is_extended_id=bool(r["flags"] & EXTENDED), is_rx=bool(r["flags"] & RX),
+            channel=channel, is_fd=fd,
             bitrate_switch=fd))
     return len(rows)
 

@@ -148,7 +148,8 @@ def problems_of(sc: Scenario, emu: dict[str, Any] | None, ctrl: dict[str, Any] |
         if ctrl is None:
             out.append("controller: wrote no results")
         elif ctrl.get("exit_reason") != "finished":
-            out.append(f"controller: ended: {ctrl.get('exit_reason')}")
+            out.append(f"controller: ended: {ctrl.get('exit_reason')}"
+                       + (f" ({ctrl['why']})" if ctrl.get("why") else ""))
     if emu is None:
         return [*out, "rig: the emulator wrote no results"]
     reason = emu.get("exit_reason")

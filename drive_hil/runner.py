@@ -179,6 +179,11 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     summary["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 2)
     write_json(out / EMULATOR_JSON, clean(summary))
     if not standalone:
+        if result.exit_reason not in ("finished", "interrupted"):  # a node that gives up
+            safe = result.safe_state
+            why = safe.get("reason") if safe.get("entered") else None
+            print(f"drive-hil emulator: stopped: {result.exit_reason}"
+                  + (f" ({why})" if why else "") + f" on {spec}", file=sys.stderr)
         return 0 if result.exit_reason == "finished" else 1
     # run alone (a foreign controller on the bus): the emulator's own verdict and report
     finalize(out, sc.run.log_file)
@@ -224,7 +229,11 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
     summary["pid"] = os.getpid()
     summary["host_realtime"] = applied
     write_json(out / CONTROLLER_JSON, clean(summary))
-    return 0 if result.exit_reason == "finished" else 1
+    if result.exit_reason == "finished":
+        return 0
+    if result.why and result.exit_reason != "interrupted":  # a node that gives up says why
+        print(f"drive-hil controller: stopped: {result.why} on {spec}", file=sys.stderr)
+    return 1
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray]:

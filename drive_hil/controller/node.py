@@ -58,6 +58,7 @@ ZERO = (0.0, 0.0, 0.0)
 @dataclass
 class ControllerResult:
     exit_reason: str
+    why: str
     samples: int
     commands_sent: int
     rx: int
@@ -87,6 +88,7 @@ class ControllerResult:
     def summary(self) -> dict[str, Any]:
         return {
             "exit_reason": self.exit_reason,
+            "why": self.why,
             "emulator_period_s": self.emulator_period_s,
             "engine": self.engine,
             "samples": self.samples,
@@ -302,6 +304,9 @@ class ControllerNode:
         self.interrupted_by: int | None = None
         cpu0 = time.process_time()
         self.last_heard = time.monotonic()
+        #: silence counts only once the emulator was heard: before, run.startup_timeout_s
+        #: (either node may start first, with any gap)
+        self.heard_peer = False
         self.stage.reset()
         if self.checked is not None:
             self.checked.reset_checks()
@@ -347,7 +352,12 @@ class ControllerNode:
             self.incomplete += 1
             self.pending = None
             return
-        if now - self.last_heard >= self.sc.run.peer_timeout_s:
+        run = self.sc.run
+        if not self.heard_peer:
+            if now - self.last_heard >= run.startup_timeout_s:
+                self.exit_reason = "no_emulator"
+            return
+        if now - self.last_heard >= run.peer_timeout_s:
             self.exit_reason = "peer_lost"
             return
         if (self.realtime and not self.safe_on_silence and self.last_seq is not None
@@ -374,8 +384,6 @@ class ControllerNode:
         if entry is None or flags & self.foreign:
             self.rejected["other_axis" if fid in self.other_ids else "unknown_id"] += 1
             return
-        self.last_heard = now
-        self.safe_on_silence = False
         check, name = entry
         if self.realtime:
             self.monitors[name].frame(ts)
@@ -385,6 +393,10 @@ class ControllerNode:
             values, reason = accept(check(data), self.e2e[name])
         if reason is not None:
             self.rejected[reason] += 1
+        else:  # only a genuine frame keeps the peer alive
+            self.last_heard = now
+            self.heard_peer = True
+            self.safe_on_silence = False
         if name == Protocol.STATUS:
             if values is not None:
                 self._on_status(values, now)
@@ -475,6 +487,18 @@ class ControllerNode:
         if self.stage.publishes and k % self.publish_every == 0:
             self._publish_estimates()
 
+    def _why(self) -> str:
+        """Why the controller stopped, in words (empty when the run finished)."""
+        run, reason = self.sc.run, self.exit_reason
+        if reason == "no_emulator":
+            return (f"no emulator heard within {run.startup_timeout_s:g} s (axis "
+                    f"{run.axis}: no valid EncoderSample, PhaseCurrents or EmulatorStatus)")
+        if reason == "peer_lost":
+            return f"the emulator went silent for {run.peer_timeout_s:g} s"
+        if reason == "emulator_safe_state":
+            return "the emulator latched its safe state (lockstep ends there)"
+        return ""
+
     def _result(self, cpu_s: float) -> ControllerResult:
         if self.checked is not None:
             self.checked.merge_e2e(self.e2e)
@@ -483,7 +507,8 @@ class ControllerNode:
             for n, mon in self.monitors.items():
                 self.e2e[n].counts[E2EStatus.NONEWDATA] += mon.no_new_data
         return ControllerResult(
-            exit_reason=self.exit_reason or "peer_lost", samples=self.samples,
+            exit_reason=self.exit_reason or "peer_lost", why=self._why(),
+            samples=self.samples,
             commands_sent=self.sent, rx=self.rx, incomplete_samples=self.incomplete,
             safe_answers=self.safe_answers, rx_rejected=self.rejected,
             e2e={n: r.summary() | {"lost": r.lost} for n, r in self.e2e.items()},

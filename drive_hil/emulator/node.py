@@ -51,6 +51,7 @@ from drive_hil.units import RPM, TWO_PI
 from drive_hil.wire.e2e import COUNTER_MODULO, E2EReceiver, E2EStatus, accept
 from drive_hil.wire.frames import (
     FLAG_ERROR,
+    FLAG_EXTENDED,
     FLAG_FD,
     FLAG_REMOTE,
     FOREIGN,
@@ -433,7 +434,7 @@ class EmulatorNode:
             return None
         self.rx_total += 1
         self.heard_ns = self.clock.now_ns()
-        self.rec.frame(ts, fid, data, True)
+        self.rec.frame(ts, fid, data, True, bool(flags & FLAG_EXTENDED))
         if flags & (FLAG_ERROR | FLAG_REMOTE):
             self.rx.error_or_remote += 1
             return None
