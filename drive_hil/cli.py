@@ -181,6 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
+    if args_list[:1] in (["emulator"], ["controller"]):  # a node: signals from its start
+        from drive_hil.signals import NODE
+
+        NODE.install()
     ap = build_parser()
     args = ap.parse_args(args_list)
     try:

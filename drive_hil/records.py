@@ -7,8 +7,8 @@ last block written. :func:`finalize` turns them into the run's log (python-can's
 the extension: BLF, ASC, MF4, ...) and ``trace.npz``, chunk by chunk, and removes them.
 
 Spool formats (little endian): a frame is ``<d I B B 64s``: timestamp [s], CAN ID, payload
-length, flags (bit 0: received, bit 1: FD, bit 2: extended ID), payload; the trace spool starts with a line of
-column names and holds float64 rows.
+length, flags (bit 0: received, bit 1: FD, bit 2: extended ID), payload; the trace spool
+starts with a line of column names and holds float64 rows.
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ timeout sends SIGTERM, then SIGKILL after a grace period.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import json
 import os
@@ -46,6 +47,7 @@ from drive_hil.records import (
     has_spools,
     remove_outputs,
 )
+from drive_hil.signals import NODE
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
 from drive_hil.wire.protocol import Protocol
 
@@ -113,6 +115,23 @@ def interruptible() -> Iterator[None]:
             signal.signal(s, h)
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def _node_loop() -> Any:
+    """The node's run loop: interruptible by the first signal, by none after it. In a
+    process started without the CLI's node command (tests), the handlers come here."""
+    if signal.getsignal(signal.SIGINT) != NODE._handle:
+        NODE.install()
+    return NODE.loop()
+
+
+def _die_with_parent() -> None:
+    """In a child before exec: SIGKILL when the parent dies, whatever kills it."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
 def exit_status_for(signum: int | None, passed: bool) -> int:
     if signum is not None:
         return 128 + signum
@@ -158,9 +177,11 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     plant = motors.get(sc.motor.kind).plant(sc)
     recorder = StreamRecorder(out, plant.trace_names)
     try:
-        with interruptible():
-            result = motors.emulator_node(sc, link, plant=plant, progress=progress,
-                                          recorder=recorder).run()
+        node = motors.emulator_node(sc, link, plant=plant, progress=progress,
+                                    recorder=recorder)
+        node.pending_signal = NODE.pending
+        with _node_loop():
+            result = node.run()
     finally:
         link.close()
         recorder.close()
@@ -221,8 +242,10 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
     applied = host_realtime.apply(sc, "controller")
     link = _link(sc, spec, lan, "controller")
     try:
-        with interruptible():
-            result = motors.controller_node(sc, link).run()
+        node = motors.controller_node(sc, link)
+        node.pending_signal = NODE.pending
+        with _node_loop():
+            result = node.run()
     finally:
         link.close()
     summary = result.summary()
@@ -287,7 +310,7 @@ def reexec_in_namespace(argv: list[str], named: str | None = None) -> int:
 
 
 def _run_forwarding(cmd: list[str], env: dict[str, str]) -> int:
-    proc = subprocess.Popen(cmd, env=env)
+    proc = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent)
 
     def forward(signum: int, frame: Any) -> None:
         with contextlib.suppress(ProcessLookupError):
@@ -343,7 +366,7 @@ class _Children:
         self.timed_out = False
 
     def start(self, role: str, cmd: list[str], env: dict[str, str]) -> None:
-        self.procs[role] = subprocess.Popen(cmd, env=env)
+        self.procs[role] = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent)
 
     def signal_all(self, signum: int) -> None:
         for p in self.procs.values():

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -145,6 +146,42 @@ def overrun(out: Path) -> dict[str, object]:
     return {"exit": run.returncode, "stderr": err.decode()[-2000:]}
 
 
+def group_sigint(out: Path, tries: str) -> dict[str, object]:
+    """Ctrl-C as a terminal sends it, to the whole process group of drive-hil run, at a random
+    moment of each run (before the loop, inside it, at its end)."""
+    import random
+
+    rng = random.Random(int(tries))
+    results = []
+    for i in range(int(tries)):
+        d = out / f"run{i}"
+        cmd = [sys.executable, "-m", "drive_hil.cli", "run", "scenarios/pmsm_seed.toml",
+               "--out", str(d), "--no-plots", "--quiet", "--set", "run.duration_s=1.0"]
+        run = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               start_new_session=True)  # a group of its own, as a shell's job
+        node_pid(run, "emulator")  # from the nodes' start: imports, handshake, loop, end
+        time.sleep(rng.uniform(0.0, 3.0))
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(run.pid, signal.SIGINT)
+        _, err = run.communicate(timeout=120)
+        results.append({"exit": run.returncode, "stderr": err.decode()[-500:]})
+    return {"runs": results}
+
+
+def sigkill_run(out: Path) -> dict[str, object]:
+    """SIGKILL of drive-hil run mid-run: what is left of its processes 1 s later."""
+    run = drive_hil(out, duration=30.0)
+    wait_running(out, run)
+    kids = children_of(run.pid)
+    grandkids = [g for k in kids for g in children_of(k) if Path(f"/proc/{k}").exists()]
+    run.kill()
+    run.wait()
+    time.sleep(1.0)
+    left = [p for p in kids + grandkids if Path(f"/proc/{p}").exists()
+            and Path(f"/proc/{p}/stat").read_text().split()[2] != "Z"]
+    return {"children": len(kids), "left": left}
+
+
 def two_runs(out: Path) -> dict[str, object]:
     """Two runs started in one namespace on one group and axis."""
     a = drive_hil(out / "a", duration=1.0)
@@ -159,5 +196,6 @@ if __name__ == "__main__":
     out.mkdir(parents=True, exist_ok=True)
     args = sys.argv[3:]
     result = {"garbage": garbage, "logger": logger, "stop": stop, "sigstop": sigstop,
-              "two_runs": two_runs, "overrun": overrun}[case](out, *args)  # type: ignore[operator]
+              "two_runs": two_runs, "overrun": overrun, "group_sigint": group_sigint,
+              "sigkill_run": sigkill_run}[case](out, *args)  # type: ignore[operator]
     print(json.dumps(result))

@@ -195,3 +195,31 @@ def test_a_signal_inside_a_period_counts_the_periods_the_trace_holds(
             assert z["t"].size == res.cycles
     else:
         assert res.trace["t"].size == res.cycles
+
+
+@pytest.mark.netns
+@needs_netns
+@pytest.mark.slow
+def test_group_ctrl_c_at_random_moments_always_gives_a_complete_report(tmp_path: Path) -> None:
+    tries = 10
+    res = inside("group_sigint", tmp_path, str(tries), timeout=900)
+    for i, run in enumerate(res["runs"]):
+        assert "Traceback" not in run["stderr"], run["stderr"]
+        rep = report(tmp_path / f"run{i}")
+        if rep["ended_by"] == "interrupted":
+            assert run["exit"] == 130, run
+        else:  # the signal came after the run had ended: its verdict stands
+            assert rep["ended_by"] == "finished" and run["exit"] == 0, run
+        # both nodes' results are in the report, whatever moment the signal hit
+        for side in ("emulator", "controller"):
+            assert isinstance(rep.get(side), dict) and "cycles" in rep["emulator"], (i, rep)
+        assert rep["emulator"]["exit_reason"] in ("interrupted", "finished")
+        assert rep["controller"]["exit_reason"] in ("interrupted", "finished")
+
+
+@pytest.mark.netns
+@needs_netns
+def test_a_sigkill_of_run_leaves_no_process_after_a_second(tmp_path: Path) -> None:
+    res = inside("sigkill_run", tmp_path)
+    assert res["children"] >= 1
+    assert res["left"] == [], res

@@ -168,6 +168,8 @@ class ControllerNode:
         self.last_command: tuple[int, tuple[float, float, float], int] | None = None
         self.answers_repeated = 0
         self.sent_frames = SentFrames()
+        #: the process's check for a signal that came before the loop (drive_hil.signals)
+        self.pending_signal: Any = None
         # the frame path in C where it is built: the sensor frames arrive checked and the
         # command is packed and sent in one call (drive_hil.wire.fastlink)
         self.engine = {"name": "python", "requested": requested(), "reason": "asked for"}
@@ -323,6 +325,9 @@ class ControllerNode:
         if self.realtime:
             gc.disable()  # no reference cycles here; no collector pauses mid-run
         try:
+            pending = self.pending_signal() if self.pending_signal is not None else None
+            if pending is not None:  # a signal came before the loop: it ends it at once
+                raise Interrupted(pending)
             while self.exit_reason is None:
                 timeout = (self.sample_timeout if self.pending is not None
                            and self.sample_timeout else silence_timeout)

@@ -294,6 +294,8 @@ class EmulatorNode:
         self.latched_at_end: bool | None = None
         #: while the compiled engine runs: it sends EmulatorStatus (drive_hil.emulator.engine)
         self.status_sender: Any = None
+        #: the process's check for a signal that came before the loop (drive_hil.signals)
+        self.pending_signal: Any = None
         self.record_waits = 0
         self.final_state: tuple[float, ...] | None = None
 
@@ -593,6 +595,9 @@ class EmulatorNode:
         self.heard_ns = clock.now_ns()
         self.overrun = {"events": 0, "periods": 0, "worst_ns": 0}
         try:
+            pending = self.pending_signal() if self.pending_signal is not None else None
+            if pending is not None:  # a signal came before the run: it ends it at once
+                raise Interrupted(pending)
             return self._run(x)
         except Interrupted as stop:
             return self._interrupted(stop.signum)
