@@ -185,6 +185,9 @@ def main(argv: list[str] | None = None) -> int:
         from drive_hil.signals import NODE
 
         NODE.install()
+        # a node writes spool files, never a log: python-can's MF4 writer (asammdf, pandas:
+        # most of a second of start-up) is kept out of the process before `import can`
+        sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
     ap = build_parser()
     args = ap.parse_args(args_list)
     try:

@@ -30,7 +30,7 @@ def frame_periods(sc: Scenario, sent_only: bool = False) -> dict[str, float]:
                "EmulatorStatus": sc.run.status_period_s,
                "EmulatorTiming": sc.run.status_period_s,
                "ControllerEstimates": sc.controller.estimate.publish_period_s}
-    if sent_only and not motors.get(sc.motor.kind).stage(sc).publishes:
+    if sent_only and not motors.get(sc.motor.kind).make_stage(sc).publishes:
         del periods["ControllerEstimates"]
     return periods
 

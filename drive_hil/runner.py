@@ -116,6 +116,16 @@ def interruptible() -> Iterator[None]:
 
 
 PR_SET_PDEATHSIG = 1
+#: what a node process never needs: the other node, log writers' and plotting's heavy parts
+_FOREIGN = ("asammdf", "pandas", "dask", "distributed", "matplotlib")
+
+
+def foreign_modules(role: str) -> list[str]:
+    """The modules of this node process that it should not hold (tested): the other node's
+    code and what only the orchestration uses."""
+    other = "drive_hil.controller" if role == "emulator" else "drive_hil.emulator"
+    return sorted(m for m, mod in sys.modules.items() if mod is not None and (
+        m == other or m.startswith(other + ".") or m.split(".")[0] in _FOREIGN))
 
 
 def _node_loop() -> Any:
@@ -174,7 +184,7 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     sc = dataclasses.replace(sc, faults=with_fault_roles(sc.faults, emulator_alone=standalone))
     applied = host_realtime.apply(sc, "emulator")
     link = _link(sc, spec, lan, "emulator")
-    plant = motors.get(sc.motor.kind).plant(sc)
+    plant = motors.get(sc.motor.kind).make_plant(sc)
     recorder = StreamRecorder(out, plant.trace_names)
     try:
         node = motors.emulator_node(sc, link, plant=plant, progress=progress,
@@ -196,6 +206,7 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     summary["pid"] = os.getpid()
     summary["log_frames"] = recorder.frame_count
     summary["host_realtime"] = applied
+    summary["foreign_modules"] = foreign_modules("emulator")
     # peak resident memory of this process (KiB on Linux): flat whatever the run's length
     summary["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 2)
     write_json(out / EMULATOR_JSON, clean(summary))
@@ -251,6 +262,7 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
     summary = result.summary()
     summary["pid"] = os.getpid()
     summary["host_realtime"] = applied
+    summary["foreign_modules"] = foreign_modules("controller")
     write_json(out / CONTROLLER_JSON, clean(summary))
     if result.exit_reason == "finished":
         return 0

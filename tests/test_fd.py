@@ -90,7 +90,7 @@ def test_a_classic_node_counts_fd_frames_as_foreign_and_an_fd_node_takes_them() 
         from drive_hil.motors import get
 
         sc = load("pmsm_seed", ["run.duration_s=0.01", "run.peer_timeout_s=0.3"])
-        node = ControllerNode(sc, bus_b, get("pmsm").stage(sc))
+        node = ControllerNode(sc, bus_b, get("pmsm").make_stage(sc))
         p = Protocol(0)
         data = p.encoder.pack(0, 0, 0.0, 0.0, 0)
         bus_a.send(can.Message(arbitration_id=p.encoder.frame_id, data=data, is_fd=True,

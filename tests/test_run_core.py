@@ -160,7 +160,7 @@ def test_a_signal_inside_a_period_counts_the_periods_the_trace_holds(
     from drive_hil.scenario import load_scenario
 
     sc = load_scenario("pmsm_known", ["run.duration_s=0.1"])
-    plant = motors.get("pmsm").plant(sc)
+    plant = motors.get("pmsm").make_plant(sc)
     real = plant.stepper
 
     def stepper() -> Any:

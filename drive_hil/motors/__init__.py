@@ -74,7 +74,7 @@ def emulator_node(sc: Scenario, bus: can.BusABC | FrameLink, plant: Any = None,
     from drive_hil.emulator.node import EmulatorNode
 
     if plant is None:
-        plant = get(sc.motor.kind).plant(sc)
+        plant = get(sc.motor.kind).make_plant(sc)
     return EmulatorNode(sc, bus, plant=plant, **kwargs)
 
 
@@ -83,4 +83,4 @@ def controller_node(sc: Scenario, bus: can.BusABC | FrameLink,
     """drive-hil's controller node of ``sc`` on ``bus``, with its motor kind's control stage."""
     from drive_hil.controller.node import ControllerNode
 
-    return ControllerNode(sc, bus, stage=get(sc.motor.kind).stage(sc), **kwargs)
+    return ControllerNode(sc, bus, stage=get(sc.motor.kind).make_stage(sc), **kwargs)

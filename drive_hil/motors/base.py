@@ -9,18 +9,37 @@ ask the kind. docs/architecture.md shows a new kind added in four files.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from drive_hil.config import Scenario
 from drive_hil.errors import ConfigError
 
+if TYPE_CHECKING:  # the nodes' seams, for mypy only: the registry loads no node code
+    from drive_hil.controller.stages import ControlStage
+    from drive_hil.emulator.adapters import PlantAdapter
+
 Series = dict[str, list[float]]
 Trace = dict[str, np.ndarray]
+PlantFactory = Callable[[Scenario], "PlantAdapter"]
+StageFactory = Callable[[Scenario], "ControlStage"]
+
+
+def resolve(ref: str | Callable[..., Any], what: str) -> Callable[..., Any]:
+    """A factory named ``"module:attr"`` (imported on first use, as python-can's BACKENDS),
+    or the factory itself."""
+    if not isinstance(ref, str):
+        return ref
+    module, _, attr = ref.partition(":")
+    try:
+        return typing.cast(Callable[..., Any], getattr(importlib.import_module(module), attr))
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"{what} {ref!r} cannot be loaded: {exc}") from exc
 
 
 def _no_estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
@@ -42,8 +61,11 @@ class MotorKind:
     #: the ``[motor.<name>]`` (and ``[controller.model]``) table: a dataclass whose fields
     #: carry their defaults and limits
     table: type
-    plant: Callable[[Scenario], Any]
-    stage: Callable[[Scenario], Any]
+    #: the emulator's plant adapter factory: ``"module:attr"`` (loaded only by the process
+    #: that builds a plant) or the callable
+    plant: str | PlantFactory
+    #: the controller's control stage factory, likewise
+    stage: str | StageFactory
     #: table -> the frozen parameter dataclass both peers may know (default: the table is it)
     to_params: Callable[[Any], Any] = field(default=lambda t: t)
     #: report.json "estimates": per published estimate, truth, initial, final, error
@@ -63,6 +85,16 @@ class MotorKind:
     units: dict[str, tuple[str, str, str]] = field(default_factory=dict)
     #: the datasheet's conventions: angle zero, axes, transforms, what the wire's signals mean
     conventions: dict[str, str] = field(default_factory=dict)
+
+    def make_plant(self, sc: Scenario) -> PlantAdapter:
+        """The plant adapter of ``sc`` (its module imported on first use)."""
+        factory: PlantFactory = resolve(self.plant, f"motor kind {self.name}: plant")
+        return factory(sc)
+
+    def make_stage(self, sc: Scenario) -> ControlStage:
+        """The control stage of ``sc`` (its module imported on first use)."""
+        factory: StageFactory = resolve(self.stage, f"motor kind {self.name}: stage")
+        return factory(sc)
 
     def params_from(self, table: Any, path: str) -> Any:
         try:

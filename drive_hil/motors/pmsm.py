@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from drive_hil.config import Scenario
-from drive_hil.controller.stages.pmsm import PmsmStage
-from drive_hil.emulator.adapters.pmsm import PmsmAdapter
 from drive_hil.models.pmsm import PmsmParams
 from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace
@@ -90,13 +88,21 @@ def estimates_plot(sc: Scenario, series: Series, trace: Trace, out: Path, plt: A
     return fig
 
 
+if TYPE_CHECKING:  # mypy checks the factories named below against the nodes' Protocols
+    from drive_hil.controller.stages.pmsm import PmsmStage
+    from drive_hil.emulator.adapters.pmsm import PmsmAdapter
+    from drive_hil.motors.base import PlantFactory, StageFactory
+
+    _plant: PlantFactory = PmsmAdapter
+    _stage: StageFactory = PmsmStage
+
 KIND = register(MotorKind(
     name="pmsm",
     description="permanent-magnet synchronous motor, seed 001 (input-output linearization, "
                 "MRAS load torque, flux and resistance estimation)",
     table=PmsmParams,
-    plant=PmsmAdapter,
-    stage=PmsmStage,
+    plant="drive_hil.emulator.adapters.pmsm:PmsmAdapter",
+    stage="drive_hil.controller.stages.pmsm:PmsmStage",
     estimates=estimates,
     current_series=("i_d", "i_q"),
     voltage_series=("u_d", "u_q"),

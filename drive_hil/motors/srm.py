@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from drive_hil.config import Scenario
-from drive_hil.controller.stages.srm import SrmStage
-from drive_hil.emulator.adapters.srm import SrmAdapter
 from drive_hil.errors import ConfigError
 from drive_hil.models.srm import SrmModel, SrmParams
 from drive_hil.motors import register
@@ -80,14 +78,22 @@ def check(sc: Scenario) -> None:
                           f"{k_a * k_w:g}")
 
 
+if TYPE_CHECKING:  # mypy checks the factories named below against the nodes' Protocols
+    from drive_hil.controller.stages.srm import SrmStage
+    from drive_hil.emulator.adapters.srm import SrmAdapter
+    from drive_hil.motors.base import PlantFactory, StageFactory
+
+    _plant: PlantFactory = SrmAdapter
+    _stage: StageFactory = SrmStage
+
 KIND = register(MotorKind(
     name="srm",
     description="3-phase 6/4 switched reluctance motor, seed 000 (commutators, "
                 "feedback-linearizing control, five adaptive update laws)",
     table=SrmTable,
     to_params=to_params,
-    plant=SrmAdapter,
-    stage=SrmStage,
+    plant="drive_hil.emulator.adapters.srm:SrmAdapter",
+    stage="drive_hil.controller.stages.srm:SrmStage",
     estimates=estimates,
     current_series=("i_1", "i_2", "i_3"),
     voltage_series=("u_1", "u_2", "u_3"),

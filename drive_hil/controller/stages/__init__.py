@@ -14,10 +14,17 @@ from typing import Protocol
 class ControlStage(Protocol):
     """One control step per sensor sample."""
 
-    #: EstimateSet name -> ControllerEstimates signals this stage publishes (empty: none)
-    estimate_sets: dict[str, tuple[str, ...]]
-    #: the stage has estimates to publish every ``controller.estimate.publish_period_s``
-    publishes: bool
+    @property
+    def estimate_sets(self) -> dict[str, tuple[str, ...]]:
+        """EstimateSet name -> ControllerEstimates signals this stage publishes (empty:
+        none)."""
+        ...
+
+    @property
+    def publishes(self) -> bool:
+        """The stage has estimates to publish every
+        ``controller.estimate.publish_period_s``."""
+        ...
 
     def reset(self) -> None:
         """Back to the state before the first sample."""

@@ -20,10 +20,18 @@ PHASE_INDEX = {"a": 0, "b": 1, "c": 2}
 class PlantAdapter(Protocol):
     """One motor behind its inverter and sensors, as the emulator node drives it."""
 
-    #: the columns of the plant trace (trace.npz), "t" first
-    trace_names: tuple[str, ...]
-    #: EstimateSet name -> ControllerEstimates signals (drive_hil.models.<kind>.ESTIMATE_SETS)
-    estimate_sets: dict[str, tuple[str, ...]]
+    @property
+    def trace_names(self) -> tuple[str, ...]:
+        """The columns of the plant trace (trace.npz), "t" first."""
+        ...
+
+    @property
+    def estimate_sets(self) -> dict[str, tuple[str, ...]]:
+        """EstimateSet name -> ControllerEstimates signals
+        (drive_hil.models.<kind>.ESTIMATE_SETS)."""
+        ...
+
+    #: the plant's parameter dataclass as it is now (a drift fault changes it)
     params: Any
 
     def initial(self) -> tuple[float, ...]: ...

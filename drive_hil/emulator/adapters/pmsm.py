@@ -20,7 +20,7 @@ class PmsmAdapter:
     """PMSM behind a two-level bridge: commands become a stationary-frame voltage vector
     limited to v_dc / sqrt(3); outputs off is the zero voltage vector."""
 
-    trace_names = ("t", *pmsm.STATE_NAMES, "t_e", "t_load", "u_d", "u_q")
+    trace_names: tuple[str, ...] = ("t", *pmsm.STATE_NAMES, "t_e", "t_load", "u_d", "u_q")
     estimate_sets = ESTIMATE_SETS
 
     def __init__(self, sc: Scenario) -> None:

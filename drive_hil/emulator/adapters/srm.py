@@ -18,7 +18,7 @@ class SrmAdapter:
     current clamped at zero by the diodes; outputs off is every switch open, so a phase that
     still carries current sees -v_dc through its diodes until the current is zero."""
 
-    trace_names = ("t", *srm.STATE_NAMES, "t_e", "t_load", "u_1", "u_2", "u_3")
+    trace_names: tuple[str, ...] = ("t", *srm.STATE_NAMES, "t_e", "t_load", "u_1", "u_2", "u_3")
     estimate_sets = ESTIMATE_SETS
 
     def __init__(self, sc: Scenario) -> None:
