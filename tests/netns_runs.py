@@ -182,6 +182,27 @@ def sigkill_run(out: Path) -> dict[str, object]:
     return {"children": len(kids), "left": left}
 
 
+def startup_order(out: Path, first: str, gap_s: str) -> dict[str, object]:
+    """``drive-hil controller`` and ``drive-hil emulator --report`` started as two commands,
+    ``first`` one first and the other ``gap_s`` seconds later (the case under test)."""
+    bus = f"udp_multicast:{GROUP}"
+
+    def node(role: str) -> subprocess.Popen[bytes]:
+        cmd = [sys.executable, "-m", "drive_hil.cli", role, "pmsm_seed", "--bus", bus,
+               "--out", str(out / role), "--set", "run.duration_s=0.2"]
+        if role == "emulator":
+            cmd.append("--report")
+        return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    second = "emulator" if first == "controller" else "controller"
+    a = node(first)
+    time.sleep(float(gap_s))
+    b = node(second)
+    outs = {first: a.communicate(timeout=120), second: b.communicate(timeout=120)}
+    return {"exit": {first: a.returncode, second: b.returncode},
+            "stderr": {r: o[1].decode()[-1000:] for r, o in outs.items()}}
+
+
 def two_runs(out: Path) -> dict[str, object]:
     """Two runs started in one namespace on one group and axis."""
     a = drive_hil(out / "a", duration=1.0)
@@ -197,5 +218,5 @@ if __name__ == "__main__":
     args = sys.argv[3:]
     result = {"garbage": garbage, "logger": logger, "stop": stop, "sigstop": sigstop,
               "two_runs": two_runs, "overrun": overrun, "group_sigint": group_sigint,
-              "sigkill_run": sigkill_run}[case](out, *args)  # type: ignore[operator]
+              "sigkill_run": sigkill_run, "startup_order": startup_order}[case](out, *args)  # type: ignore[operator]
     print(json.dumps(result))
