@@ -157,8 +157,8 @@ def problems_of(sc: Scenario, emu: dict[str, Any] | None, ctrl: dict[str, Any] |
     if reason == "rig_overrun":
         out.append(rig_overrun_problem(sc, emu))
     elif reason == "no_controller":
-        out.append(f"controller: no controller answered within {sc.run.startup_timeout_s:g} s"
-                   + (f" ({safe['reason']})" if safe.get("reason") else ""))
+        out.append("controller: " + (safe.get("reason") or "no controller answered within "
+                                     f"{sc.run.startup_timeout_s:g} s"))
     elif reason not in ("finished", "interrupted"):
         # the safe state: the controller's commands (or their absence) brought it
         out.append(f"controller: the emulator ended in its safe state ({reason})"

@@ -32,6 +32,7 @@ import numpy as np
 
 from drive_hil import motors
 from drive_hil.config import Scenario
+from drive_hil.engine_choice import requested as requested_engine
 from drive_hil.errors import BusSpecError, ConfigError, Interrupted, LeakRefused
 from drive_hil.faults import with_fault_roles
 from drive_hil.host import netns
@@ -176,6 +177,7 @@ def _link(sc: Scenario, spec: BusSpec, lan: bool, role: str) -> Any:
 
 def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
                          progress: bool, standalone: bool = False) -> int:
+    requested_engine()  # a wrong DRIVE_HIL_ENGINE is one line before anything runs
     if standalone:
         prepare_out(out, sc)
     else:
@@ -248,6 +250,7 @@ def verdict_line(report: dict[str, Any], path: Path) -> str:
 
 
 def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) -> int:
+    requested_engine()
     ensure_out(out, sc)
     sc = dataclasses.replace(sc, faults=with_fault_roles(sc.faults, emulator_alone=False))
     applied = host_realtime.apply(sc, "controller")
@@ -425,6 +428,7 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
         )
     prepare_out(out, sc)
     host_realtime.check(sc)
+    requested_engine()  # a wrong DRIVE_HIL_ENGINE is one line before any node starts
     # a bus that cannot be opened is the nodes' reason in one line, before any node starts
     _link(sc, spec, lan, "emulator").close()
     t0 = time.monotonic()

@@ -15,15 +15,34 @@ from pathlib import Path
 import can
 import pytest
 from can.interfaces.udp_multicast import bus as udp_bus
+from hypothesis import settings
 
 from drive_hil.wire.bus import check_multicast_confined
 
 ROOT = Path(__file__).resolve().parent.parent
 
+# no verdict may depend on host load: hypothesis's per-example wall-time deadline is one
+settings.register_profile("drive_hil", deadline=None)
+settings.load_profile("drive_hil")
+
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--bus", default="virtual:pytest",
                      help="bus spec for the transport contract tests (tests/transport)")
+
+
+#: modules whose tests start node processes, clusters or wheel builds (seconds each)
+_PROCESS_MODULES = {"test_cluster", "test_cli_library", "test_external", "test_fd"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """``-m quick`` (under two minutes): every test that starts no node processes, no
+    namespace, no cluster, no wheel build and no VM."""
+    slow = {"netns", "slow", "vcan"}
+    for item in items:
+        module = item.nodeid.split("::")[0].rsplit("/", 1)[-1].removesuffix(".py")
+        if not slow & {m.name for m in item.iter_markers()} and module not in _PROCESS_MODULES:
+            item.add_marker(pytest.mark.quick)
 
 
 @pytest.fixture(scope="session")

@@ -70,3 +70,14 @@ def against_a_foreign_controller(sc: Scenario, channel: str) -> tuple[Any, Any]:
         eb.shutdown()
         cb.shutdown()
     return rep, foreign
+
+
+def skip_if_the_rig_overran(rep: dict[str, Any]) -> None:
+    """A real-time test is a verdict on the controller and the protocol, judged against the
+    rig's own overruns: when the host stalled the rig past run.max_overrun_rate, the run says
+    so (ended_by rig_overrun, exit 3) and the test skips with that reason, never fails."""
+    import pytest
+
+    if rep.get("ended_by") == "rig_overrun":
+        rig = [p for p in rep.get("problems", []) if p.startswith("rig:")]
+        pytest.skip(f"the host stalled the rig: {rig[0] if rig else 'rig_overrun'}")

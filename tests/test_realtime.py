@@ -13,6 +13,8 @@ import pytest
 
 from drive_hil.host import netns
 
+from .helpers import skip_if_the_rig_overran
+
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.netns, pytest.mark.slow,
               pytest.mark.skipif(not netns.available(), reason="no private network namespace")]
@@ -32,6 +34,7 @@ def test_realtime_1khz_for_seconds_loses_no_frame(tmp_path: Path) -> None:
                   "--set", "plant.max_current_a=65",
                   "--set", "run.watchdog_periods=40", "--set", "controller.reset_after_s=0.02")
     rep = json.loads((tmp_path / "report.json").read_text())
+    skip_if_the_rig_overran(rep)
     assert rep["mode"] == "realtime" and rep["cycles"] == 4000, r.stdout + r.stderr
     assert rep["frames"]["lost"] == 0
     # on a shared 2-core host deadlines are missed in bursts when the host is busy; a broken
@@ -67,6 +70,7 @@ def _run_silence(tmp_path: Path, fault: str, duration_s: float) -> tuple[Any, di
                   "--set", "criteria.safe_state_allowed=true", "--set", "criteria.miss_rate=1",
                   "--set", "criteria.lost_frames=1000000")
     rep = json.loads((tmp_path / "report.json").read_text())
+    skip_if_the_rig_overran(rep)
     return r, rep
 
 
@@ -102,14 +106,25 @@ def test_silence_latches_the_safe_state_and_a_reset_frame_leaves_it(tmp_path: Pa
     assert rep["controller"]["resets_sent"] >= 1
 
 
-def _kill_script(role: str, after_s: float, extra: list[str], out: Path) -> str:
+def _kill_script(role: str, extra: list[str], out: Path) -> str:
+    """drive-hil run, its ``role`` node killed once the loop is seen running (the spool of
+    frames has grown by 300 kB, about 0.6 s of a 2 kHz loop): an event, not a wall time."""
     return (
-        "import os, signal, subprocess, sys, threading\n"
+        "import os, signal, subprocess, sys, threading, time\n"
+        "from pathlib import Path\n"
         "orig = subprocess.Popen\n"
+        f"spool = Path({str(out)!r}) / 'frames.spool'\n"
+        "def kill_when_running(p):\n"
+        "    end = time.monotonic() + 120\n"
+        "    while time.monotonic() < end and p.poll() is None:\n"
+        "        if spool.exists() and spool.stat().st_size > 300_000:\n"
+        "            os.kill(p.pid, signal.SIGKILL)\n"
+        "            return\n"
+        "        time.sleep(0.01)\n"
         "def popen(cmd, *a, **k):\n"
         "    p = orig(cmd, *a, **k)\n"
         f"    if {role!r} in cmd:\n"
-        f"        threading.Timer({after_s}, lambda: os.kill(p.pid, signal.SIGKILL)).start()\n"
+        "        threading.Thread(target=kill_when_running, args=(p,), daemon=True).start()\n"
         "    return p\n"
         "subprocess.Popen = popen\n"
         "from drive_hil.cli import main\n"
@@ -119,16 +134,17 @@ def _kill_script(role: str, after_s: float, extra: list[str], out: Path) -> str:
 
 
 def test_kill_controller_in_realtime_reaches_safe_state_in_watchdog_time(tmp_path: Path) -> None:
-    script = _kill_script("controller", 2.5, ["--set", "run.duration_s=4",
+    script = _kill_script("controller", ["--set", "run.duration_s=4",
                                               "--set", "controller.reset_after_s=0.02",
                                               "--set", "plant.max_current_a=65",
                                               "--set", "run.watchdog_periods=40"],
                           tmp_path)
     r = subprocess.run([*netns.unshare_argv(), sys.executable, "-c", script],
                        capture_output=True, text=True, timeout=200, cwd=ROOT)
+    rep = json.loads((tmp_path / "report.json").read_text())
+    skip_if_the_rig_overran(rep)
     assert r.returncode == 1, r.stdout + r.stderr
     assert "controller process was killed by SIGKILL" in r.stdout
-    rep = json.loads((tmp_path / "report.json").read_text())
     # the emulator kept its clock: the whole run was simulated, the rest in the safe state
     assert rep["cycles"] == 8000 and rep["safe_state"]["latched_at_end"]
     # the last safe state is the kill's: it came within the watchdog time (40 periods =
@@ -145,7 +161,7 @@ def test_kill_controller_in_realtime_reaches_safe_state_in_watchdog_time(tmp_pat
 
 
 def test_kill_emulator_the_controller_stops_and_run_fails_clearly(tmp_path: Path) -> None:
-    script = _kill_script("emulator", 2.5, ["--set", "run.duration_s=4",
+    script = _kill_script("emulator", ["--set", "run.duration_s=4",
                                             "--set", "run.peer_timeout_s=1.0"], tmp_path)
     r = subprocess.run([*netns.unshare_argv(), sys.executable, "-c", script],
                        capture_output=True, text=True, timeout=200, cwd=ROOT)
@@ -153,6 +169,7 @@ def test_kill_emulator_the_controller_stops_and_run_fails_clearly(tmp_path: Path
     assert r.returncode == 3, r.stdout + r.stderr
     assert "emulator process was killed by SIGKILL" in r.stdout
     rep = json.loads((tmp_path / "report.json").read_text())
+    skip_if_the_rig_overran(rep)
     assert rep["passed"] is False and rep["failed_side"] == "rig"
     ctrl = json.loads((tmp_path / "controller.json").read_text())
     assert ctrl["exit_reason"] == "peer_lost"  # stopped commanding, exited by itself

@@ -24,16 +24,19 @@ from ..helpers import run_nodes
 LEAN = ("socketcan", "udp_multicast")
 
 
-@pytest.fixture(params=["lean", "python-can"])
-def link_spec(request: pytest.FixtureRequest, bus_spec: str) -> str:
-    """The bus spec with each frame-path implementation it has: drive-hil's lean link (raw
-    AF_CAN, raw multicast) and python-can's bus through BusABC."""
-    interface = bus_spec.partition(":")[0]
-    if request.param == "lean":
-        if interface not in LEAN:
-            pytest.skip(f"{interface} has no lean link: python-can's bus is its frame path")
-        return bus_spec
-    return f"{bus_spec},link=python-can"
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    """Each frame-path implementation the bus has: drive-hil's lean link (raw AF_CAN, raw
+    multicast) where there is one, and python-can's bus through BusABC. A bus without a lean
+    link (virtual) gets no lean case at all: a test that can never run here is not collected."""
+    if "link_kind" in metafunc.fixturenames:
+        interface = str(metafunc.config.getoption("--bus")).partition(":")[0]
+        metafunc.parametrize("link_kind", ["lean", "python-can"] if interface in LEAN
+                             else ["python-can"])
+
+
+@pytest.fixture
+def link_spec(link_kind: str, bus_spec: str) -> str:
+    return bus_spec if link_kind == "lean" else f"{bus_spec},link=python-can"
 
 
 @pytest.fixture
