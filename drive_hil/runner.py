@@ -50,6 +50,7 @@ from drive_hil.records import (
 )
 from drive_hil.signals import NODE
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
+from drive_hil.wire.frames import heard
 from drive_hil.wire.protocol import Protocol
 
 EMULATOR_JSON = "emulator.json"
@@ -137,6 +138,20 @@ def _node_loop() -> Any:
     return NODE.loop()
 
 
+def check_axis_free(sc: Scenario, spec: BusSpec, link: Any) -> None:
+    """Listen one and a half status periods for another emulator's EmulatorStatus on the
+    axis (it sends one every status period from power-up): heard, the run is refused."""
+    try:
+        status_id = Protocol(sc.run.axis, frame_format=sc.run.frame_format).status.frame_id
+        busy = heard(link, status_id, 1.5 * sc.run.status_period_s)
+    finally:
+        link.close()
+    if busy:
+        raise ConfigError(f"axis {sc.run.axis} of {spec} is in use: another emulator's "
+                          "EmulatorStatus was heard there (another run on this bus and axis? "
+                          "use --set run.axis=N or another bus)")
+
+
 def _die_with_parent() -> None:
     """In a child before exec: SIGKILL when the parent dies, whatever kills it."""
     with contextlib.suppress(OSError, AttributeError):
@@ -178,7 +193,8 @@ def _link(sc: Scenario, spec: BusSpec, lan: bool, role: str) -> Any:
 def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
                          progress: bool, standalone: bool = False) -> int:
     requested_engine()  # a wrong DRIVE_HIL_ENGINE is one line before anything runs
-    if standalone:
+    if standalone:  # alone on a bus: listen before talking (drive-hil run did it for its own)
+        check_axis_free(sc, spec, _link(sc, spec, lan, "emulator"))
         prepare_out(out, sc)
     else:
         ensure_out(out, sc)
@@ -429,8 +445,9 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     prepare_out(out, sc)
     host_realtime.check(sc)
     requested_engine()  # a wrong DRIVE_HIL_ENGINE is one line before any node starts
-    # a bus that cannot be opened is the nodes' reason in one line, before any node starts
-    _link(sc, spec, lan, "emulator").close()
+    # a bus that cannot be opened is the nodes' reason in one line, before any node starts;
+    # and an axis another emulator runs on is refused before a node of ours talks on it
+    check_axis_free(sc, spec, _link(sc, spec, lan, "emulator"))
     t0 = time.monotonic()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     kids = _Children()

@@ -203,13 +203,16 @@ def startup_order(out: Path, first: str, gap_s: str) -> dict[str, object]:
             "stderr": {r: o[1].decode()[-1000:] for r, o in outs.items()}}
 
 
-def two_runs(out: Path) -> dict[str, object]:
-    """Two runs started in one namespace on one group and axis."""
+def two_runs(out: Path, second_after_first_runs: str = "") -> dict[str, object]:
+    """Two runs in one namespace on one group and axis: started together, or the second once
+    the first is seen running."""
     a = drive_hil(out / "a", duration=1.0)
+    if second_after_first_runs:
+        wait_running(out / "a", a)
     b = drive_hil(out / "b", duration=1.0)
+    _, err_b = b.communicate(timeout=120)
     a.communicate(timeout=120)
-    b.communicate(timeout=120)
-    return {"exit": [a.returncode, b.returncode]}
+    return {"exit": [a.returncode, b.returncode], "stderr_b": err_b.decode()[-2000:]}
 
 
 if __name__ == "__main__":

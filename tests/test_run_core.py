@@ -112,12 +112,27 @@ def test_a_lockstep_peer_stopped_for_2_s_changes_nothing(tmp_path: Path, role: s
 @pytest.mark.netns
 @needs_netns
 def test_two_runs_on_one_group_name_the_second_sender(tmp_path: Path) -> None:
-    inside("two_runs", tmp_path)
-    for run in ("a", "b"):
+    """Started together, both may listen before either talks: then each names the other
+    sender; or one finds the other up and refuses (exit 2, no report)."""
+    res = inside("two_runs", tmp_path)
+    for i, run in enumerate(("a", "b")):
+        if res["exit"][i] == 2 and not (tmp_path / run / "report.json").exists():
+            continue  # refused: the axis was in use
         rep = report(tmp_path / run)
-        assert rep["passed"] is False
-        assert any(p.startswith("bus: another sender on axis 0") for p in rep["problems"]), \
-            rep["problems"]
+        assert rep["passed"] is False or 2 in res["exit"]
+        if rep["passed"] is False:
+            assert any(p.startswith("bus: another sender on axis 0")
+                       for p in rep["problems"]), rep["problems"]
+
+
+@pytest.mark.netns
+@needs_netns
+def test_a_second_run_on_an_axis_in_use_refuses_and_the_first_goes_on(tmp_path: Path) -> None:
+    res = inside("two_runs", tmp_path, "after")
+    assert res["exit"] == [0, 2], res
+    (line,) = res["stderr_b"].strip().splitlines()
+    assert "axis 0 of udp_multicast:239.74.163.2 is in use" in line
+    assert report(tmp_path / "a")["passed"] is True
 
 
 def _mount_ns_available() -> bool:

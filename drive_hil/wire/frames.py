@@ -18,7 +18,7 @@ from typing import Any, Protocol
 import can
 
 __all__ = ["FLAG_ERROR", "FLAG_EXTENDED", "FLAG_FD", "FLAG_REMOTE", "BusLink", "Frame",
-           "FrameLink", "SentFrames", "SocketReceiver", "as_link", "frame_of"]
+           "FrameLink", "SentFrames", "SocketReceiver", "as_link", "frame_of", "heard"]
 
 #: (timestamp [s], CAN ID, payload, flags)
 Frame = tuple[float, int, bytes, int]
@@ -164,6 +164,17 @@ class SocketReceiver:
                     return None
             except InterruptedError:
                 continue
+
+
+def heard(link: FrameLink, frame_id: int, window_s: float) -> bool:
+    """Whether a standard frame ``frame_id`` comes within ``window_s`` (listen before talk:
+    call it before this node sent anything, so that nothing heard is its own)."""
+    deadline = time.monotonic() + window_s
+    while (left := deadline - time.monotonic()) > 0:
+        frame = link.recv(left)
+        if frame is not None and frame[1] == frame_id and not frame[3] & FOREIGN:
+            return True
+    return False
 
 
 def frame_of(msg: can.Message) -> Frame:
