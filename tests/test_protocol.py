@@ -192,3 +192,30 @@ def test_multiplexed_estimates_round_trip_and_checks() -> None:
     bad[4] ^= 0x01
     assert codec.check(bad)[0] == "wrong_crc"
     assert codec.check(data[:6])[0] == "wrong_length"
+
+
+def test_the_wire_is_written_by_name_when_a_dbc_moves_its_signals(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A DBC whose EncoderSample has RotorAngle and RotorSpeed swapped (another layout, the
+    same signals): a frame packed by name decodes, with that DBC, to the values by name;
+    packed in the old order it would put the speed into the angle."""
+    import cantools
+
+    from drive_hil.wire.protocol import Protocol, default_dbc_path
+
+    text = default_dbc_path().read_text()
+    text = text.replace(" SG_ RotorAngle : 24|16@1+", " SG_ RotorAngle : 40|16@1+", 1)
+    text = text.replace(" SG_ RotorSpeed : 40|16@1-", " SG_ RotorSpeed : 24|16@1-", 1)
+    dbc = tmp_path / "moved.dbc"
+    dbc.write_text(text)
+    old, new = Protocol(0), Protocol(0, dbc=dbc)
+    assert old.encoder.payload_signals != new.encoder.payload_signals  # the order moved
+    signals = dict(SampleSeq=7, RotorAngle=1.5, RotorSpeed=-12.3, EncoderStatus=0)
+    decoded = cantools.database.load_file(str(dbc)).get_message_by_name(
+        "EncoderSample").decode(bytes(new.encoder.pack(5, **signals)), decode_choices=False)
+    for name, value in signals.items():
+        assert decoded[name] == pytest.approx(value, abs=0.01), name
+    # in the old order the speed would go into RotorAngle: here its range refuses it
+    from drive_hil.errors import SignalRangeError
+
+    with pytest.raises(SignalRangeError, match=r"RotorAngle = -12\.3"):
+        new.encoder.pack(5, *[signals[n] for n in old.encoder.payload_signals])

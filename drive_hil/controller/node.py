@@ -153,6 +153,10 @@ class ControllerNode:
                        p.currents.frame_id: (p.currents.check, p.currents.name),
                        p.status.frame_id: (p.status.check, p.STATUS),
                        p.timing.frame_id: (p.timing.check, p.TIMING)}
+        # OutputEnable from the DBC's value table
+        self.OUTPUT_ON, self.OUTPUT_OFF = int(p.output_enable.ON), int(p.output_enable.OFF)
+        self.counter_index = {c.name: c.counter_index
+                              for c in (p.encoder, p.currents, p.status, p.timing)}
         ti = p.timing.index
         self.i_control_period = ti["ControlPeriod"]
         #: the emulator's control period as EmulatorTiming announced it (None: not heard)
@@ -227,7 +231,8 @@ class ControllerNode:
             values[i_en] = enable
             self.checked.pack_send(self.command_index, counter, tuple(values))
         else:
-            data = self.proto.command.pack(counter, seq, ua, ub, uc, enable)
+            data = self.proto.command.pack(counter, AnswersSeq=seq, Voltage_a=ua,
+                                           Voltage_b=ub, Voltage_c=uc, OutputEnable=enable)
             self._emit(Protocol.COMMAND, bytes(data))
         self.sent += 1
 
@@ -250,7 +255,7 @@ class ControllerNode:
     def _safe_answer(self, seq: int) -> None:
         """Answer sample ``seq`` with the outputs off, once."""
         if self.answered != seq:
-            self._command(seq, ZERO, 0)
+            self._command(seq, ZERO, self.OUTPUT_OFF)
             self.safe_answers += 1
         elif not self.realtime:
             self._answer_again(seq)
@@ -266,7 +271,7 @@ class ControllerNode:
 
     def _request_reset(self) -> None:
         data = self.proto.request.pack(self._next(Protocol.REQUEST),
-                                       int(self.proto.request_code.RESET_FAULT))
+                                       Request=int(self.proto.request_code.RESET_FAULT))
         self._emit(Protocol.REQUEST, bytes(data))
         self.resets_sent += 1
 
@@ -342,7 +347,8 @@ class ControllerNode:
             self.interrupted_by = stop.signum
             with contextlib.suppress(OSError, Interrupted):  # outputs off on the way out
                 if self.last_seq is not None:
-                    self._command((self.last_seq + 1) % self.proto.seq_modulo, ZERO, 0)
+                    self._command((self.last_seq + 1) % self.proto.seq_modulo, ZERO,
+                                  self.OUTPUT_OFF)
         finally:
             if gc_was:
                 gc.enable()
@@ -369,7 +375,7 @@ class ControllerNode:
                 and now - self.last_heard >= self.sensor_silence):
             # the sensor frames stopped: switch the outputs off (answering the sample that
             # would have come next), once per silence
-            self._command((self.last_seq + 1) % self.proto.seq_modulo, ZERO, 0)
+            self._command((self.last_seq + 1) % self.proto.seq_modulo, ZERO, self.OUTPUT_OFF)
             self.safe_on_silence = True
             self.silences += 1
 
@@ -395,7 +401,7 @@ class ControllerNode:
         if len(frame) > 4 and frame[4] >= 0:
             values, reason = frame[6], frame[5]
         else:
-            values, reason = accept(check(data), self.e2e[name])
+            values, reason = accept(check(data), self.e2e[name], self.counter_index[name])
         if reason is not None:
             self.rejected[reason] += 1
         else:  # only a genuine frame keeps the peer alive
@@ -478,9 +484,9 @@ class ControllerNode:
         u = self.stage.step(k, sample[self.i_angle] + self.angle_offset, sample[self.i_speed],
                             (currents[ia], currents[ib], currents[ic]))
         if math.isfinite(u[0] + u[1] + u[2]):
-            self._command(seq, u, 1)
+            self._command(seq, u, self.OUTPUT_ON)
         else:  # never a silent wrong command: switch the outputs off, count it, go on
-            self._command(seq, ZERO, 0)
+            self._command(seq, ZERO, self.OUTPUT_OFF)
             self.nonfinite += 1
             self.stage.reset()
         self.answered = seq

@@ -439,8 +439,7 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
                      b"" if table is None else np.ascontiguousarray(table, "<f8").tobytes()))
     st, ti = p.status.index, p.timing.index
     timing_values = [0.0] * len(p.timing.signal_names)
-    for name, v in zip(("RunMode", "FrameFormat", "ControlPeriod", "StatusPeriod"),
-                       node.timing_values, strict=True):
+    for name, v in node.timing_values.items():
         timing_values[ti[name]] = float(v)
     cfg.update(status=_message(p.status), timing=_message(p.timing), si_state=st["DriveState"],
                si_fault=st["FaultCode"], si_time=st["SimTime"], si_missed=st["MissedCommands"],

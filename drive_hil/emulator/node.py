@@ -218,9 +218,11 @@ class EmulatorNode:
         self.own_ids = {p.encoder.frame_id, p.currents.frame_id, p.status.frame_id,
                         p.timing.frame_id}
         # EmulatorTiming: the run's timing on the bus, from power-up
-        self.timing_values = (int(p.run_mode[scenario.run.mode.upper()]),
-                              int(p.frame_format_code[scenario.run.frame_format.upper()]),
-                              scenario.run.control_period_s, scenario.run.status_period_s)
+        self.timing_values = {"RunMode": int(p.run_mode[scenario.run.mode.upper()]),
+                              "FrameFormat": int(p.frame_format_code[
+                                  scenario.run.frame_format.upper()]),
+                              "ControlPeriod": scenario.run.control_period_s,
+                              "StatusPeriod": scenario.run.status_period_s}
         self.other_ids = p.all_axes_ids() - set(p.by_id)
         self.cmd_id = p.command.frame_id
         self.est_id = p.estimates.frame_id
@@ -231,8 +233,10 @@ class EmulatorNode:
         ci = p.command.index
         self.i_answers, self.i_enable = ci["AnswersSeq"], ci["OutputEnable"]
         self.i_volts = (ci["Voltage_a"], ci["Voltage_b"], ci["Voltage_c"])
-        self.status_saturated = int(value_enum(p.encoder.message, "EncoderStatus",
-                                               ("OK", "SATURATED")).SATURATED)
+        self.output_on = int(p.output_enable.ON)
+        encoder_status = value_enum(p.encoder.message, "EncoderStatus", ("OK", "SATURATED"))
+        self.status_ok = int(encoder_status.OK)
+        self.status_saturated = int(encoder_status.SATURATED)
         if p.fd:
             self.v_dc_wire = p.encoder.clamp("DcLinkVoltage", self.v_dc)
             self.sample_time_max = p.encoder.limits["SampleTime"][1]
@@ -307,10 +311,10 @@ class EmulatorNode:
         return _progress(total, self.progress)
 
     # ------------------------------------------------------------------ frames out
-    def _send(self, name: str, *values: float) -> None:
+    def _send(self, name: str, **signals: float) -> None:
         codec = self.proto.codecs[name]
         n = self.counters[name]
-        data = bytes(codec.pack(n, *values))
+        data = bytes(codec.pack(n, **signals))
         self.counters[name] = (n + 1) % COUNTER_MODULO
         if self.wire.active:
             for nm, d in self.wire.sent(name, data, self.sim_time, self.clock.wall_s()):
@@ -342,18 +346,23 @@ class EmulatorNode:
         cur = p.currents
         currents = (cur.clamp("Current_a", i_a), cur.clamp("Current_b", i_b),
                     cur.clamp("Current_c", i_c))
-        status = 0  # EncoderStatus OK
+        status = self.status_ok
         if speed != omega or currents != (i_a, i_b, i_c):  # the wire clips: never silently
             self._saturated("RotorSpeed" if speed != omega else "Current", t)
             if speed != omega and currents != (i_a, i_b, i_c):
                 self._saturated("Current", t)
             status = self.status_saturated
+        i_a, i_b, i_c = currents
         if p.fd:  # one FD frame: the encoder, the currents, the DC link and the sample time
-            self._send(p.SENSOR, seq, counts * res, speed, status, *currents, self.v_dc_wire,
-                       min(t, self.sample_time_max))
+            self._send(p.SENSOR, SampleSeq=seq, RotorAngle=counts * res, RotorSpeed=speed,
+                       EncoderStatus=status, Current_a=i_a, Current_b=i_b, Current_c=i_c,
+                       DcLinkVoltage=self.v_dc_wire,
+                       SampleTime=min(t, self.sample_time_max))
         else:
-            self._send(p.ENCODER, seq, counts * res, speed, status)
-            self._send(p.CURRENTS, seq & p.seq_low_mask, *currents)
+            self._send(p.ENCODER, SampleSeq=seq, RotorAngle=counts * res, RotorSpeed=speed,
+                       EncoderStatus=status)
+            self._send(p.CURRENTS, SampleSeqLow=seq & p.seq_low_mask, Current_a=i_a,
+                       Current_b=i_b, Current_c=i_c)
         if len(self.wire.log) > self._watched_sensor_log:  # a sensor fault hit this sample
             k = self._unwrap(seq)
             for i, _ in self.wire.log[self._watched_sensor_log:]:
@@ -395,7 +404,7 @@ class EmulatorNode:
         k = self._unwrap(int(values[self.i_answers]))
         for j in [j for j in self._watch if j <= k]:
             for fault, direction in self._watch.pop(j):
-                enabled = int(values[self.i_enable]) == 1
+                enabled = int(values[self.i_enable]) == self.output_on
                 if direction == "sensor" and j == k:
                     self._react(fault, "normal_answer" if enabled else "safe_answer")
                 elif direction == "sensor":
@@ -419,10 +428,11 @@ class EmulatorNode:
         # the DBC's counters saturate and never count down (the final tally of lost
         # commands is recomputed at the end of a real-time run, and may be lower)
         self.missed_on_wire = max(self.missed_on_wire, min(self.commands_lost, self.missed_max))
-        self._send(self.proto.STATUS, int(self.state), int(self.fault),
-                   min(sim_time, self.sim_time_max), self.missed_on_wire,
-                   min(self.rx.rejected, self.rx_errors_max))
-        self._send(self.proto.TIMING, *self.timing_values)
+        self._send(self.proto.STATUS, DriveState=int(self.state), FaultCode=int(self.fault),
+                   SimTime=min(sim_time, self.sim_time_max),
+                   MissedCommands=self.missed_on_wire,
+                   RxErrors=min(self.rx.rejected, self.rx_errors_max))
+        self._send(self.proto.TIMING, **self.timing_values)
 
     # ------------------------------------------------------------------ frames in
     def _classify(self, frame: Frame) -> tuple[float, ...] | None:
@@ -463,7 +473,8 @@ class EmulatorNode:
     def _checked(self, name: str, codec: Any, data: bytes) -> Any:
         """The values of a frame that passes its length, CRC, range and E2E sequence checks,
         else None (counted by reason)."""
-        values, reason = accept(codec.check(data), self.e2e[name])
+        values, reason = accept(codec.check(data), self.e2e[name],
+                                getattr(codec, "counter_index", None))
         if reason is not None:
             setattr(self.rx, reason, getattr(self.rx, reason) + 1)
             if reason not in self.first_reject:

@@ -102,18 +102,25 @@ class E2EReceiver:
         return {s.name: n for s, n in self.counts.items()}
 
 
-def accept(checked: tuple[str, Any], receiver: E2EReceiver) -> tuple[Any, str | None]:
+def accept(checked: tuple[str, Any], receiver: E2EReceiver,
+           counter_index: int | None = None) -> tuple[Any, str | None]:
     """A receiver's verdict on one frame: ``(values, None)`` when it passed its codec's checks
     (``checked`` is ``codec.check(data)``) and its E2E sequence is new (OK or OKSOMELOST),
     else ``(None, reason)``: ``wrong_length``, ``wrong_crc``, ``out_of_range`` or
     ``e2e_sequence`` (REPEATED or WRONGSEQUENCE). The E2E state machine sees every frame
-    whose counter it can read, and a wrong CRC."""
+    whose counter it can read, and a wrong CRC. ``counter_index``: where E2E_Counter stands in
+    a codec's values (:attr:`Codec.counter_index`); a multiplexed codec's values are a dict."""
     reason, values = checked
     if values is None:
         if reason == "wrong_crc":
             receiver.check(0, False)
         return None, reason
-    counter = values["E2E_Counter"] if isinstance(values, dict) else values[1]
+    if isinstance(values, dict):
+        counter = values["E2E_Counter"]
+    elif counter_index is None:
+        raise TypeError("accept: counter_index is needed for a codec's values")
+    else:
+        counter = values[counter_index]
     status = receiver.check(int(counter), True)
     if status is E2EStatus.REPEATED or status is E2EStatus.WRONGSEQUENCE:
         return None, "e2e_sequence"

@@ -126,8 +126,10 @@ def _layouts(message: Message) -> list[_SignalLayout]:
 class Codec:
     """Compiled encoder/decoder of one message at one CAN ID (the E2E data id).
 
-    ``pack(counter, *values)`` takes the physical values of :attr:`payload_signals` in order,
-    checks them against the DBC range, and returns the protected 8-byte payload.
+    ``pack(counter, **signals)`` takes the physical values by signal name (keyword-only, as
+    the nodes write every frame), checks them against the DBC range, and returns the protected
+    payload; a reordered DBC gives the same frames. ``pack(counter, *values)`` takes them in
+    the DBC's order instead (for code that reads the order from :attr:`payload_signals`).
     ``unpack(data)`` returns the physical values of *all* signals in DBC order; use
     :meth:`check` for length, CRC and range.
     """
@@ -149,6 +151,7 @@ class Codec:
         self.counter_index = self.index["E2E_Counter"]
         self.cycle_time_s = cycle_time_s(message)
         self._pack_payload = self._compile_pack()
+        self._pack_by_name = self._compile_pack_by_name()
         self.unpack: Callable[[bytes | bytearray], tuple[float, ...]] = self._compile_unpack(False)
         self._check: Callable[
             [bytes | bytearray], tuple[str, tuple[float, ...] | None]
@@ -174,6 +177,17 @@ class Codec:
         lines.append("    return raw")
         ns: dict[str, Any] = {"_range": _range_error}
         exec("\n".join(lines), ns)
+        return ns["pack"]
+
+    def _compile_pack_by_name(self) -> Callable[..., int]:
+        """``pack(counter, *, <signal>=...)``: keyword-only, named after the DBC's signals."""
+        names = [n for n in self.signal_names if n not in E2E_SIGNALS]
+        if not all(n.isidentifier() for n in names):
+            raise ConfigError(f"{self.name}: signal names must be identifiers")
+        src = (f"def pack(counter, *, {', '.join(names)}):\n"
+               f"    return _positional(counter, {', '.join(names)})")
+        ns: dict[str, Any] = {"_positional": self._pack_payload}
+        exec(src, ns)
         return ns["pack"]
 
     def _compile_unpack(self, checked: bool) -> Callable[..., Any]:
@@ -209,8 +223,15 @@ class Codec:
         exec("\n".join(lines), ns)
         return ns["unpack"]
 
-    def pack(self, counter: int, *values: float) -> bytearray:
-        buf = bytearray(self._pack_payload(counter, *values).to_bytes(self.length, "little"))
+    def pack(self, counter: int, *values: float, **signals: float) -> bytearray:
+        if signals:
+            if values:
+                raise TypeError(f"{self.name}: pack takes the signals by name or in order, "
+                                "not both")
+            raw = self._pack_by_name(counter, **signals)
+        else:
+            raw = self._pack_payload(counter, *values)
+        buf = bytearray(raw.to_bytes(self.length, "little"))
         protect(buf, self.frame_id)
         return buf
 
@@ -218,7 +239,7 @@ class Codec:
         missing = [n for n in self.payload_signals if n not in values]
         if missing:
             raise KeyError(f"{self.name}: missing signals {missing}")
-        return self.pack(counter, *(values[n] for n in self.payload_signals))
+        return self.pack(counter, **{n: values[n] for n in self.payload_signals})
 
     def clamp(self, name: str, value: float) -> float:
         lo, hi = self.limits[name]
