@@ -80,9 +80,9 @@ def srm_law_us(law: str, periods: int) -> float:
     from drive_hil.config import ReferenceConfig
     from drive_hil.controller.laws.srm import SrmControl, SrmGains
     from drive_hil.controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
-    from drive_hil.controller.references import SpeedReference
     from drive_hil.emulator.plant import srm
     from drive_hil.models.srm import SrmModel
+    from drive_hil.references import SpeedReference
 
     p = srm.SrmParams()
     m = SrmModel.of(p).perturbed(0.2)  # the sweeps' controller.model_error

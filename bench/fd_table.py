@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from drive_hil.analysis.cli import message_set
 from drive_hil.analysis.wcrt import analyse
+from drive_hil.analysis_cli import message_set
 from drive_hil.wire.protocol import load_database
 
 FAST = ("VoltageCommand", "SensorSample", "EncoderSample", "PhaseCurrents")

@@ -173,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control rates to measure (default 1, 2, 5, 10, 20 kHz)")
     p.add_argument("--json", action="store_true", help="as JSON")
 
-    from drive_hil.analysis.cli import add_parsers
+    from drive_hil.analysis_cli import add_parsers
 
     add_parsers(sub, EPILOG)
     return ap
@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     if args.command in ("analyze", "wcrt"):
-        from drive_hil.analysis import cli as acli
+        from drive_hil import analysis_cli as acli
 
         return acli.run_analyze(args) if args.command == "analyze" else acli.run_wcrt(args)
     if args.command == "sweep":

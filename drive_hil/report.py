@@ -12,8 +12,8 @@ import numpy as np
 
 from drive_hil import motors
 from drive_hil.config import Scenario
-from drive_hil.controller.references import SpeedReference
 from drive_hil.faults import fault_table
+from drive_hil.references import SpeedReference
 from drive_hil.units import RPM
 
 

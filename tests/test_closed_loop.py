@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drive_hil.config import Scenario
-from drive_hil.controller.references import RPM
+from drive_hil.references import RPM
 from drive_hil.report import tracking
 
 from .helpers import run_nodes

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from drive_hil.emulator.inverter import limit_star_voltage
 from drive_hil.emulator.plant import pmsm
-from drive_hil.wire.transforms import (
+from drive_hil.models.transforms import (
     abc_to_dq,
     clarke,
     dq_to_abc,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from drive_hil.wire.transforms import clarke
+from drive_hil.models.transforms import clarke
 
 
 def limit_star_voltage(

@@ -15,9 +15,9 @@ from drive_hil.controller.laws.pmsm_mras import (
     ObserverGains,
     error_matrix,
 )
-from drive_hil.controller.references import SpeedReference
 from drive_hil.models.pmsm import ESTIMATE_SETS
-from drive_hil.wire.transforms import abc_to_dq, dq_to_abc
+from drive_hil.models.transforms import abc_to_dq, dq_to_abc
+from drive_hil.references import SpeedReference
 
 
 def _gains(cls: type, values: dict[str, float | None]) -> object:

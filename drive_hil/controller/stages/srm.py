@@ -6,8 +6,8 @@ from __future__ import annotations
 from drive_hil.config import Scenario
 from drive_hil.controller.laws.srm import SrmControl, SrmGains
 from drive_hil.controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
-from drive_hil.controller.references import SpeedReference
 from drive_hil.models.srm import ESTIMATE_SETS, SrmModel
+from drive_hil.references import SpeedReference
 
 #: adaptation gains per SRM update law (relative rates, measured in docs/srm.md)
 DEFAULT_GAIN = {"lyapunov": 1e-6, "gradient": 2.0, "normalized_gradient": 1e4,

@@ -12,8 +12,8 @@ from drive_hil.emulator.adapters import PHASE_ANGLE
 from drive_hil.emulator.inverter import limit_star_voltage
 from drive_hil.emulator.plant import pmsm
 from drive_hil.models.pmsm import ESTIMATE_SETS
+from drive_hil.models.transforms import dq_to_abc, inverse_park, park
 from drive_hil.units import RPM
-from drive_hil.wire.transforms import dq_to_abc, inverse_park, park
 
 
 class PmsmAdapter:
