@@ -87,7 +87,8 @@ class FaultConfig:
     #: current_sensor_* and open_phase: phase a, b, c (or all)
     phase: str = field(default="a", metadata=_choice("a", "b", "c", "all"))
     #: parameter_drift: which parameter drifts (relative rate ``value`` per second)
-    parameter: str = field(default="r_s", metadata=_choice("r_s", "psi_m"))
+    #: (the motor kind's DRIFTABLE names: drive_hil.models.<kind>; any other is refused)
+    parameter: str = "r_s"
     #: command-side wire faults: who applies them. "sender": drive-hil's controller as it
     #: sends; "emulator": the emulator as it receives (any controller, a foreign one too);
     #: "auto": the emulator when it runs alone (drive-hil emulator), else the sender.

@@ -255,5 +255,11 @@ def _cross_check(sc: Scenario) -> None:
     suffix = Path(r.log_file).suffix.lower()
     if suffix not in (".blf", ".asc", ".log", ".mf4", ".csv", ".trc"):
         raise ConfigError(f"run.log_file: unsupported log format {suffix!r} (blf, asc, log, mf4)")
-    motors.get(sc.motor.kind).check(sc)
+    kind = motors.get(sc.motor.kind)
+    kind.check(sc)
     validate_faults(sc.faults)
+    for i, f in enumerate(sc.faults):
+        if f.kind == "parameter_drift" and f.parameter not in kind.driftable:
+            can = ", ".join(kind.driftable) or "none"
+            raise ConfigError(f"faults[{i}] (parameter_drift): {f.parameter!r} is not a "
+                              f"parameter of the {kind.name} motor (it can drift: {can})")

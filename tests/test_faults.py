@@ -129,3 +129,25 @@ def test_plant_faults_are_injected_and_change_the_run(kind: str, target: str,
 def test_bad_fault_tables_are_config_errors(bad: str) -> None:
     with pytest.raises(ConfigError):
         load_scenario("scenarios/pmsm_seed.toml", [bad])
+
+
+def test_a_drift_the_motor_has_no_parameter_for_is_refused_and_its_own_changes_the_run(
+        tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import numpy as np
+    import pytest
+
+    from drive_hil.api import run_in_process
+    from drive_hil.errors import ConfigError
+    from drive_hil.scenario import load_scenario
+
+    with pytest.raises(ConfigError, match=r"'psi_m' is not a parameter of the srm motor"):
+        load_scenario("srm_trapezoid", ['faults=[{kind="parameter_drift", parameter="psi_m"}]'])
+    base = ["run.duration_s=0.05"]
+    run_in_process("srm_trapezoid", overrides=base, out=tmp_path / "plain")
+    plain = np.load(tmp_path / "plain" / "trace.npz")
+    for name in ("r", "r_s"):  # the SRM's own name, and the PMSM's for the same resistance
+        drift = f'faults=[{{kind="parameter_drift", parameter="{name}", value=20.0}}]'
+        run_in_process("srm_trapezoid", overrides=[*base, drift], out=tmp_path / name)
+        drifted = np.load(tmp_path / name / "trace.npz")
+        currents = ("i_1", "i_2", "i_3")
+        assert any(not np.array_equal(plain[c], drifted[c]) for c in currents), name

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 #: EstimateSet value (DBC value table) -> the ControllerEstimates signals it carries
 ESTIMATE_SETS: dict[str, tuple[str, ...]] = {"PMSM": ("R_s_hat", "Psi_m_hat", "T_L_hat")}
+#: parameter_drift faults this motor takes: fault parameter -> PmsmParams field
+DRIFTABLE: dict[str, str] = {"r_s": "r_s", "psi_m": "psi_m"}
 
 
 @dataclass(frozen=True)

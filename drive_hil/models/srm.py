@@ -15,6 +15,9 @@ PHASE_SHIFT = 2.0 * math.pi / 3.0
 
 #: EstimateSet value (DBC value table) -> the ControllerEstimates signals it carries; a row of
 #: the estimate series is complete when the last set arrives
+#: parameter_drift faults this motor takes: fault parameter -> SrmParams field (r_s, the
+#: PMSM's name for the winding resistance, maps to the SRM's r; it has no magnet flux)
+DRIFTABLE: dict[str, str] = {"r": "r", "r_s": "r"}
 ESTIMATE_SETS: dict[str, tuple[str, ...]] = {
     "SRM_ELECTRICAL": ("R_hat", "C0_hat", "C1_hat"),
     "SRM_MECHANICAL": ("J_hat", "B_hat"),

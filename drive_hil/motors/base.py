@@ -79,6 +79,9 @@ class MotorKind:
     ripple: bool = False
     #: estimates.png: (sc, series, trace, out, plt) -> path, or None
     estimates_plot: Callable[..., Any] | None = None
+    #: parameter_drift faults it takes: fault parameter -> parameter field (any other is a
+    #: configuration error: a fault that would change nothing is refused)
+    driftable: dict[str, str] = field(default_factory=dict)
     #: checks across tables that only this kind needs (ConfigError)
     check: Callable[[Scenario], None] = _no_check
     #: the datasheet (drive-hil describe): parameter -> (symbol, unit, meaning)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drive_hil.config import Scenario
-from drive_hil.models.pmsm import PmsmParams
+from drive_hil.models.pmsm import DRIFTABLE, PmsmParams
 from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace
 
@@ -104,6 +104,7 @@ KIND = register(MotorKind(
     plant="drive_hil.emulator.adapters.pmsm:PmsmAdapter",
     stage="drive_hil.controller.stages.pmsm:PmsmStage",
     estimates=estimates,
+    driftable=DRIFTABLE,
     current_series=("i_d", "i_q"),
     voltage_series=("u_d", "u_q"),
     speed_companion=("i_d", "i_d_a"),

@@ -9,7 +9,7 @@ import numpy as np
 
 from drive_hil.config import Scenario
 from drive_hil.errors import ConfigError
-from drive_hil.models.srm import SrmModel, SrmParams
+from drive_hil.models.srm import DRIFTABLE, SrmModel, SrmParams
 from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace, table_of
 
@@ -95,6 +95,7 @@ KIND = register(MotorKind(
     plant="drive_hil.emulator.adapters.srm:SrmAdapter",
     stage="drive_hil.controller.stages.srm:SrmStage",
     estimates=estimates,
+    driftable=DRIFTABLE,
     current_series=("i_1", "i_2", "i_3"),
     voltage_series=("u_1", "u_2", "u_3"),
     ripple=True,

@@ -11,7 +11,7 @@ from drive_hil.config import Scenario
 from drive_hil.emulator.adapters import PHASE_ANGLE
 from drive_hil.emulator.inverter import limit_star_voltage
 from drive_hil.emulator.plant import pmsm
-from drive_hil.models.pmsm import ESTIMATE_SETS
+from drive_hil.models.pmsm import DRIFTABLE, ESTIMATE_SETS
 from drive_hil.models.transforms import dq_to_abc, inverse_park, park
 from drive_hil.units import RPM
 
@@ -71,7 +71,5 @@ class PmsmAdapter:
         return (d, q, x[2], x[3])
 
     def drift(self, parameter: str, factor: float) -> None:
-        if parameter == "r_s":
-            self.params = dataclasses.replace(self.params, r_s=self.base.r_s * factor)
-        else:
-            self.params = dataclasses.replace(self.params, psi_m=self.base.psi_m * factor)
+        name = DRIFTABLE[parameter]  # the scenario refused any other
+        self.params = dataclasses.replace(self.params, **{name: getattr(self.base, name) * factor})

@@ -9,7 +9,7 @@ from typing import Any
 from drive_hil.config import Scenario
 from drive_hil.emulator.adapters import PHASE_INDEX
 from drive_hil.emulator.plant import srm
-from drive_hil.models.srm import ESTIMATE_SETS
+from drive_hil.models.srm import DRIFTABLE, ESTIMATE_SETS
 from drive_hil.units import RPM
 
 
@@ -64,6 +64,5 @@ class SrmAdapter:
         return x
 
     def drift(self, parameter: str, factor: float) -> None:
-        if parameter != "r_s":
-            return
-        self.params = dataclasses.replace(self.params, r=self.base.r * factor)
+        name = DRIFTABLE[parameter]  # the scenario refused any other
+        self.params = dataclasses.replace(self.params, **{name: getattr(self.base, name) * factor})
