@@ -242,3 +242,31 @@ def test_the_partial_last_window_is_divided_by_its_own_length(tmp_path: Path) ->
     assert len(loads) == 3
     assert loads[2] == pytest.approx(loads[0], rel=0.05)
     assert res["bus_load"]["max_window"] == pytest.approx(max(loads[:2]))
+
+
+@pytest.mark.netns
+def test_a_lockstep_log_is_on_simulated_time_and_analyzes_clean(tmp_path: Path) -> None:
+    from drive_hil.host import netns
+
+    if not netns.available():
+        pytest.skip("no private network namespace")
+    import subprocess
+    import sys
+
+    import can
+
+    root = Path(__file__).resolve().parent.parent
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "run", "pmsm_seed", "--out",
+                        str(tmp_path), "--no-plots", "--quiet"], cwd=root, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    stamps = [m.timestamp for m in can.BLFReader(str(tmp_path / "frames.blf"))]
+    assert stamps[0] == 0.0 and 0.4999 <= stamps[-1] <= 0.5  # 0.5 s simulated, not wall time
+    a = subprocess.run([sys.executable, "-m", "drive_hil.cli", "analyze",
+                        str(tmp_path / "frames.blf"), "--cycle-us", "100", "--json"], cwd=root,
+                       capture_output=True, text=True, timeout=300)
+    res = json.loads(a.stdout)
+    assert res["run_mode"] == "lockstep" and res["clock"] == "simulated"
+    assert res["deadline_misses"] == 0
+    for name in ("EncoderSample", "PhaseCurrents", "VoltageCommand"):  # exactly periodic
+        assert res["messages"][name]["cycle_violations"] == 0, name

@@ -90,6 +90,26 @@ def message_key(name: str, axis: int) -> str:
     return name if axis == 0 else f"{name}/axis{axis}"
 
 
+def run_mode(ids: np.ndarray, data: np.ndarray, dlc: np.ndarray, db: Any) -> tuple[str | None,
+                                                                                  str]:
+    """The run mode the log's EmulatorTiming frames announce, and the clock its timestamps are
+    on: a lockstep log is on simulated time (drive-hil records it so), a real-time one on the
+    kernel's receive stamps. (None, "wall") for a log without EmulatorTiming."""
+    try:
+        msg = db.get_message_by_name("EmulatorTiming")
+    except KeyError:
+        return None, "wall"
+    sel = np.nonzero((ids & ~0x7) == msg.frame_id)[0]
+    for i in sel[:8]:
+        try:
+            mode = msg.decode(bytes(data[i, :dlc[i]]), decode_choices=True)["RunMode"]
+        except Exception:  # a spoiled frame: the next one tells
+            continue
+        name = str(mode).lower()
+        return name, "simulated" if name == "lockstep" else "wall"
+    return None, "wall"
+
+
 def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None = None,
             cycle_tolerance: float = 0.5, deadline_s: float | None = None,
             cycle_override_s: float | None = None) -> dict[str, Any]:
@@ -107,6 +127,7 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
     ext, fd, brs, special = fr.extended[order], fr.fd[order], fr.brs[order], fr.special[order]
     duration = float(t[-1] - t[0])
     res["duration_s"] = duration
+    res["run_mode"], res["clock"] = run_mode(ids, data, dlc, db)
 
     # ------------------------------------------------------------ bus load, exact lengths
     nominal_bits = np.zeros(n, dtype=np.float64)

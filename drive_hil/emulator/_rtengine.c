@@ -388,6 +388,9 @@ static void *writer_main(void *arg) {
 static void record_frame(Engine *e, double ts, uint32_t id, const uint8_t *data, int n,
                          int rx, int fd) {
   uint8_t r[SPOOL_FRAME];
+  /* lockstep records on simulated time: what it sent at its sample's time, what it received
+   * half a period later (drive_hil.emulator.node.EmulatorNode._emit, _classify) */
+  if (e->lockstep) ts = rx ? e->sim_time + 0.5 * e->plant.dt : e->sim_time;
   memcpy(r, &ts, 8);
   memcpy(r + 8, &id, 4);
   r[12] = (uint8_t)n;

@@ -208,6 +208,8 @@ class EmulatorNode:
         self.plant = plant
         self.load = LoadProfile(scenario.load, scenario.run.seed)
         self.dt = scenario.run.control_period_s
+        #: lockstep records its frames on simulated time, real time on the wall clock
+        self.lockstep = scenario.run.mode == "lockstep"
         self.period_ns = round(self.dt * 1e9)
         self.heard_ns = 0
         self.interrupted_by: int | None = None
@@ -323,8 +325,9 @@ class EmulatorNode:
             self._emit(codec.frame_id, data)
 
     def _emit(self, fid: int, data: bytes) -> None:
-        # stamped as it goes onto the bus: an answer can never seem older than its question
-        self.rec.frame(self.clock.wall_s(), fid, data, False)
+        # stamped as it goes onto the bus (real time), or at its sample's simulated time
+        self.rec.frame(self.sim_time if self.lockstep else self.clock.wall_s(), fid, data,
+                       False)
         self.sent_frames.add(fid, data)
         self.link.send(fid, data)
         self.tx += 1
@@ -446,7 +449,10 @@ class EmulatorNode:
             return None
         self.rx_total += 1
         self.heard_ns = self.clock.now_ns()
-        self.rec.frame(ts, fid, data, True, bool(flags & FLAG_EXTENDED))
+        # real time: the kernel's stamp; lockstep: simulated time, half a period after the
+        # sample the emulator waits on (the answer comes within the period by construction)
+        self.rec.frame(self.sim_time + 0.5 * self.dt if self.lockstep else ts, fid, data, True,
+                       bool(flags & FLAG_EXTENDED))
         if flags & (FLAG_ERROR | FLAG_REMOTE):
             self.rx.error_or_remote += 1
             return None
