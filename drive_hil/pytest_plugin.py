@@ -28,8 +28,13 @@ emulator a test started is stopped at the end of the test, whatever happened.
 
 Parallel workers (pytest-xdist) are kept apart: worker n gets node id (axis) ``n % 8`` on a
 socketcan bus and UDP ports ``43113 + 16 n`` on udp_multicast; ``run.axis`` and ``run.bus``
-tell the controller under test where to listen. Options: ``--drive-hil-bus SPEC`` sets the
-default bus (default ``socketcan:vcan0``).
+tell the controller under test where to listen. The default bus is ``auto``, as the CLI's
+(``socketcan:vcan0`` where it is up, else udp_multicast, which needs a private network
+namespace); ``--drive-hil-bus SPEC`` or the ini option ``drive_hil_bus`` sets it, and
+``drive_hil_scenarios`` names a folder of the project's own scenario files (found by name).
+A bus that cannot be opened fails the test at once, in one line, before the controller under
+test starts. Both fixtures return a :class:`drive_hil.api.Report`. The session's header
+says drive-hil's version, the bus and the engine.
 """
 
 from __future__ import annotations
@@ -52,8 +57,57 @@ BASE_PORT = 43113
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("drive-hil")
-    group.addoption("--drive-hil-bus", default="socketcan:vcan0",
-                    help="bus spec for the drive_hil_emulator fixture (default socketcan:vcan0)")
+    group.addoption("--drive-hil-bus", default=None,
+                    help="bus spec for the drive_hil_emulator fixture (default: the ini option "
+                         "drive_hil_bus, else auto)")
+    parser.addini("drive_hil_bus", "bus spec for the drive_hil_emulator fixture (default auto)",
+                  default="auto")
+    parser.addini("drive_hil_scenarios", "a folder of scenario files the fixtures find by name",
+                  default="")
+
+
+def _bus_option(config: pytest.Config) -> str:
+    return str(config.getoption("--drive-hil-bus") or config.getini("drive_hil_bus") or "auto")
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    from drive_hil import __version__
+    from drive_hil.emulator.engine import compiled_status
+    from drive_hil.engine_choice import requested
+
+    built, why = compiled_status()
+    try:
+        want = requested()
+    except Exception as exc:  # a wrong DRIVE_HIL_ENGINE: the header says so
+        want = str(exc)
+    engine = "compiled" if built and want != "python" else "python"
+    return (f"drive-hil {__version__}: bus {_bus_option(config)}, engine {engine}"
+            + ("" if built else f" ({why})") + f" (DRIVE_HIL_ENGINE {want})")
+
+
+def _scenario(config: pytest.Config, scenario: str | Path) -> str:
+    """A scenario by name from the ini option's folder, else as given (a packaged name or a
+    path)."""
+    folder = str(config.getini("drive_hil_scenarios") or "")
+    if folder and not str(scenario).endswith(".toml"):
+        candidate = Path(config.rootpath, folder, f"{scenario}.toml")
+        if candidate.exists():
+            return str(candidate)
+    return str(scenario)
+
+
+def _check_bus(spec: str) -> str:
+    """The bus resolved (``auto``) and opened once: one line and a failed test where it
+    cannot be, before the controller under test starts."""
+    from drive_hil.errors import HilError
+    from drive_hil.wire.bus import open_link, parse_spec
+
+    try:
+        resolved = str(parse_spec(spec))
+        open_link(resolved).close()
+    except (HilError, OSError) as exc:
+        pytest.fail(f"drive-hil: the bus {spec} cannot be used here: {exc}", pytrace=False)
+    return resolved
 
 
 def worker_index() -> int:
@@ -94,8 +148,8 @@ class EmulatorRun:
         self.returncode: int | None = None
         self.stderr = ""
 
-    def wait(self, timeout: float = 300.0) -> dict[str, Any]:
-        """Wait for the run to end (bounded) and return report.json."""
+    def wait(self, timeout: float = 300.0) -> Any:
+        """Wait for the run to end (bounded) and return its :class:`drive_hil.api.Report`."""
         try:
             _, self.stderr = self.process.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -106,8 +160,9 @@ class EmulatorRun:
         if not path.exists():
             raise RuntimeError(f"the emulator wrote no report (exit {self.returncode}): "
                                f"{self.stderr.strip()}")
-        report: dict[str, Any] = json.loads(path.read_text())
-        return report
+        from drive_hil.api import Report
+
+        return Report(json.loads(path.read_text()))
 
     def stop(self) -> None:
         if self.process.poll() is None:
@@ -119,13 +174,13 @@ class EmulatorRun:
 def drive_hil_emulator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
     """Factory: ``drive_hil_emulator(scenario, bus=None, sets=(), out=None) -> EmulatorRun``."""
     runs: list[EmulatorRun] = []
-    default_bus = str(request.config.getoption("--drive-hil-bus"))
+    default_bus = _bus_option(request.config)
 
     def start(scenario: str, bus: str | None = None, sets: Sequence[str] = (),
               out: str | Path | None = None) -> EmulatorRun:
         d = Path(out) if out is not None else tmp_path / f"drive-hil-run{len(runs)}"
-        spec, sets2, axis = isolate(bus or default_bus, sets, worker_index())
-        run = EmulatorRun(str(scenario), spec, sets2, d, axis)
+        spec, sets2, axis = isolate(_check_bus(bus or default_bus), sets, worker_index())
+        run = EmulatorRun(_scenario(request.config, scenario), spec, sets2, d, axis)
         runs.append(run)
         return run
 
@@ -137,7 +192,7 @@ def drive_hil_emulator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterat
 
 
 @pytest.fixture
-def drive_hil_in_process(tmp_path: Path) -> Callable[..., Any]:
+def drive_hil_in_process(request: pytest.FixtureRequest, tmp_path: Path) -> Callable[..., Any]:
     """Factory: ``drive_hil_in_process(scenario, sets=(), emulator_bus=None,
     controller_bus=None) -> drive_hil.api.Report``; the run's report.json and trace.npz go
     to ``tmp_path/drive-hil-inproc<n>``."""
@@ -149,7 +204,8 @@ def drive_hil_in_process(tmp_path: Path) -> Callable[..., Any]:
             controller_bus: Any = None) -> Any:
         out = tmp_path / f"drive-hil-inproc{count[0]}"
         count[0] += 1
-        return run_in_process(scenario, overrides=sets, emulator_bus=emulator_bus,
+        return run_in_process(_scenario(request.config, scenario), overrides=sets,
+                              emulator_bus=emulator_bus,
                               controller_bus=controller_bus, out=out)
 
     return run

@@ -118,9 +118,31 @@ def test_killed_controller_leads_to_safe_state_and_a_clear_failure(tmp_path: Pat
 
 @needs_netns
 def test_pytest_plugin_example_runs_in_a_namespace() -> None:
-    """The documented plugin example, on udp_multicast inside a private namespace."""
-    r = _in_netns(sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+    """The documented plugin example, on udp_multicast inside a private namespace (not -q:
+    the header line shows)."""
+    r = _in_netns(sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
                   "examples/pytest_plugin", "--drive-hil-bus",
                   f"udp_multicast:{DEFAULT_MULTICAST_GROUP}")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
-    assert "1 passed" in r.stdout
+    assert "2 passed" in r.stdout
+    assert "drive-hil 0.1.0: bus udp_multicast" in r.stdout  # the session's header line
+
+
+@needs_netns
+def test_pytest_plugin_example_runs_on_two_workers_apart() -> None:
+    """pytest -n 2: each worker's emulator on its own ports, the controllers told by run.bus."""
+    r = _in_netns(sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "2",
+                  "examples/pytest_plugin", "--drive-hil-bus",
+                  f"udp_multicast:{DEFAULT_MULTICAST_GROUP}")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "2 passed" in r.stdout
+
+
+def test_pytest_plugin_fails_at_once_in_one_line_on_a_bus_it_cannot_open() -> None:
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        "examples/pytest_plugin", "--drive-hil-bus", "socketcan:nope0"],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 1
+    lines = [ln for ln in r.stdout.splitlines() if "cannot be used here" in ln]
+    assert lines and all("socketcan:nope0" in ln for ln in lines), r.stdout[-3000:]
+    assert "Traceback" not in r.stdout
