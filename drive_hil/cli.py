@@ -176,15 +176,21 @@ def build_parser() -> argparse.ArgumentParser:
     from drive_hil.analysis_cli import add_parsers
 
     add_parsers(sub, EPILOG)
+    for name, parser in sub.choices.items():
+        parser.set_defaults(func=_doctor if name == "doctor" else COMMANDS[name])
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     if args_list[:1] in (["emulator"], ["controller"]):  # a node: signals from its start
-        from drive_hil.signals import NODE
+        import signal
+
+        from drive_hil.signals import NODE, STOP_SIGNALS
 
         NODE.install()
+        # drive-hil run starts its nodes with these blocked: what came meanwhile lands now
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
         # a node writes spool files, never a log: python-can's MF4 writer (asammdf, pandas:
         # most of a second of start-up) is kept out of the process before `import can`
         sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
@@ -207,62 +213,85 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
-    if args.command in ("analyze", "wcrt"):
-        from drive_hil import analysis_cli as acli
+    func = args.func
+    return int(func(args, argv))
 
-        return acli.run_analyze(args) if args.command == "analyze" else acli.run_wcrt(args)
-    if args.command == "sweep":
-        from drive_hil.sweep import sweep
 
-        rows = sweep(args.scenario, args.grid, args.sets, args.jobs, Path(args.out), args.bus,
-                     args.lan, progress=sys.stderr.isatty() and not args.no_progress,
-                     scheduler=args.scheduler)
-        ok = sum(1 for r in rows if r.get("passed"))
-        if args.json:
-            print(dumps({"passed": ok == len(rows), "runs": len(rows), "runs_passed": ok,
-                         "summary_csv": str(Path(args.out) / "summary.csv"), "rows": rows}))
-        else:
-            print(f"drive-hil: sweep {ok}/{len(rows)} passed -> "
-                  f"{Path(args.out) / 'summary.md'}")
-        return 0 if ok == len(rows) else 1
-    if args.command == "describe":
-        from drive_hil.describe import as_markdown, as_text, datasheet
-        from drive_hil.scenario import load_scenario
+def _analyze(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil import analysis_cli as acli
 
-        sheet = datasheet(load_scenario(args.scenario, args.sets))
-        sys.stdout.write(dumps(sheet) + "\n" if args.json
-                         else as_markdown(sheet) if args.markdown else as_text(sheet))
-        return 0
-    if args.command == "dbc":
-        from drive_hil.dbcout import write_dbc
-        from drive_hil.scenario import load_scenario
+    return acli.run_analyze(args)
 
-        sc = load_scenario(args.scenario) if args.scenario is not None else None
-        sys.stdout.write(write_dbc(sc, args.output))
-        return 0
-    if args.command == "doctor":
-        return _doctor(args, argv)
-    if args.command == "scenarios":
-        from drive_hil.scenario import load_scenario, packaged_scenarios
 
-        for name, path in packaged_scenarios().items():
-            print(f"{name:<16} {load_scenario(path).description}")
-        return 0
-    if args.command == "vcan":
-        from drive_hil.host.vcan import vcan_down, vcan_up
+def _wcrt(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil import analysis_cli as acli
 
-        if args.action == "up":
-            vcan_up(args.name, args.txqueuelen)
-            print(f"drive-hil: {args.name} is up")
-        else:
-            vcan_down(args.name)
-            print(f"drive-hil: {args.name} removed")
-        return 0
-    if args.command == "vm":
-        from drive_hil.host.vm import run_in_vm
+    return acli.run_wcrt(args)
 
-        cmd = args.cmd[1:] if args.cmd[:1] == ["--"] else args.cmd
-        return run_in_vm(cmd, rwdirs=args.rwdir, kvm=args.kvm, timeout_s=args.timeout)
+
+def _sweep(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil.sweep import sweep
+
+    rows = sweep(args.scenario, args.grid, args.sets, args.jobs, Path(args.out), args.bus,
+                 args.lan, progress=sys.stderr.isatty() and not args.no_progress,
+                 scheduler=args.scheduler)
+    ok = sum(1 for r in rows if r.get("passed"))
+    if args.json:
+        print(dumps({"passed": ok == len(rows), "runs": len(rows), "runs_passed": ok,
+                     "summary_csv": str(Path(args.out) / "summary.csv"), "rows": rows}))
+    else:
+        print(f"drive-hil: sweep {ok}/{len(rows)} passed -> {Path(args.out) / 'summary.md'}")
+    return 0 if ok == len(rows) else 1
+
+
+def _describe(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil.describe import as_markdown, as_text, datasheet
+    from drive_hil.scenario import load_scenario
+
+    sheet = datasheet(load_scenario(args.scenario, args.sets))
+    sys.stdout.write(dumps(sheet) + "\n" if args.json
+                     else as_markdown(sheet) if args.markdown else as_text(sheet))
+    return 0
+
+
+def _dbc(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil.dbcout import write_dbc
+    from drive_hil.scenario import load_scenario
+
+    sc = load_scenario(args.scenario) if args.scenario is not None else None
+    sys.stdout.write(write_dbc(sc, args.output))
+    return 0
+
+
+def _scenarios(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil.scenario import load_scenario, packaged_scenarios
+
+    for name, path in packaged_scenarios().items():
+        print(f"{name:<16} {load_scenario(path).description}")
+    return 0
+
+
+def _vcan(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil.host.vcan import vcan_down, vcan_up
+
+    if args.action == "up":
+        vcan_up(args.name, args.txqueuelen)
+        print(f"drive-hil: {args.name} is up")
+    else:
+        vcan_down(args.name)
+        print(f"drive-hil: {args.name} removed")
+    return 0
+
+
+def _vm(args: argparse.Namespace, argv: list[str]) -> int:
+    from drive_hil.host.vm import run_in_vm
+
+    cmd = args.cmd[1:] if args.cmd[:1] == ["--"] else args.cmd
+    return run_in_vm(cmd, rwdirs=args.rwdir, kvm=args.kvm, timeout_s=args.timeout)
+
+
+def _scenario_command(args: argparse.Namespace, argv: list[str]) -> int:
+    """run, emulator and controller: a scenario on a bus."""
     from drive_hil import runner
     from drive_hil.scenario import load_scenario
     from drive_hil.wire.bus import parse_spec
@@ -276,7 +305,6 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
         return runner.run_emulator_process(sc, spec, out, args.lan, args.progress, args.report)
     if args.command == "controller":
         return runner.run_controller_process(sc, spec, out, args.lan)
-    # run
     if args.netns is not None and not spec.is_multicast:
         raise HilError(f"--netns is for udp_multicast; {spec} is not (socketcan needs no "
                        "namespace: candump it directly)")
@@ -285,9 +313,7 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
                                           named=args.netns)
     if runner.needs_namespace(spec, args.lan):
         # same command, resolved bus, inside a private namespace
-        rest = [a for a in argv]
-        rest = _replace_bus(rest, str(spec))
-        return runner.reexec_in_namespace(rest)
+        return runner.reexec_in_namespace(_replace_bus(list(argv), str(spec)))
     report = runner.run_scenario(sc, spec, out, args.sets, args.lan, not args.no_plots,
                                  sys.stderr.isatty(), args.wall_timeout)
     if args.json:
@@ -295,6 +321,13 @@ def _dispatch(args: argparse.Namespace, argv: list[str]) -> int:
     else:
         _print_summary(report, out, args.quiet)
     return int(report.get("exit_status", 0 if report.get("passed") else 1))
+
+
+#: subcommand -> its function (set on each subparser with set_defaults)
+COMMANDS = {"analyze": _analyze, "wcrt": _wcrt, "sweep": _sweep, "describe": _describe,
+            "dbc": _dbc, "scenarios": _scenarios, "vcan": _vcan, "vm": _vm,
+            "run": _scenario_command, "emulator": _scenario_command,
+            "controller": _scenario_command}
 
 
 def _doctor(args: argparse.Namespace, argv: list[str]) -> int:

@@ -48,7 +48,7 @@ from drive_hil.records import (
     has_spools,
     remove_outputs,
 )
-from drive_hil.signals import NODE
+from drive_hil.signals import NODE, STOP_SIGNALS
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
 from drive_hil.wire.frames import heard
 from drive_hil.wire.protocol import Protocol
@@ -156,6 +156,14 @@ def _die_with_parent() -> None:
     """In a child before exec: SIGKILL when the parent dies, whatever kills it."""
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _node_child() -> None:
+    """In a node child before exec: dies with its parent, and SIGINT and SIGTERM blocked (a
+    blocked signal stays pending across exec) until the node's CLI has its handler: a signal
+    at any moment from the process's birth is taken (drive_hil.signals)."""
+    _die_with_parent()
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
 
 
 def exit_status_for(signum: int | None, passed: bool) -> int:
@@ -397,7 +405,7 @@ class _Children:
         self.timed_out = False
 
     def start(self, role: str, cmd: list[str], env: dict[str, str]) -> None:
-        self.procs[role] = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent)
+        self.procs[role] = subprocess.Popen(cmd, env=env, preexec_fn=_node_child)
 
     def signal_all(self, signum: int) -> None:
         for p in self.procs.values():
