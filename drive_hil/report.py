@@ -229,42 +229,34 @@ def _loop_wall(emu: dict[str, Any]) -> float:
     return float(emu.get("loop_wall_time_s") or emu.get("wall_time_s") or 0.0)
 
 
-def build_report(
-    sc: Scenario,
-    bus: str,
-    emu: dict[str, Any],
-    ctrl: dict[str, Any] | None,
-    trace: dict[str, np.ndarray],
-    processes: dict[str, int | None],
-    wall_time_s: float,
-    problems: list[str],
-    controller_expected: bool = True,
-) -> dict[str, Any]:
-    """The report of a run: ``problems`` are the run's own lines (a signal, a wall timeout, a
-    process that died), each naming its side; how the nodes ended is added here."""
-    track = tracking(sc, trace)
+def frame_counts(emu: dict[str, Any], ctrl: dict[str, Any] | None
+                 ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The frames both nodes counted, and the E2E states of every message."""
     c_e2e = (ctrl or {}).get("e2e", {})
     e2e_all = {**c_e2e, **emu.get("e2e", {})}
     e2e_errors = sum(v.get("WRONGCRC", 0) + v.get("WRONGSEQUENCE", 0) + v.get("REPEATED", 0)
                      for v in e2e_all.values())
     sensor_lost = sum(c_e2e.get(m, {}).get("lost", 0)
                       for m in ("EncoderSample", "PhaseCurrents", "SensorSample"))
-    lost = emu["commands"]["lost"] + sensor_lost
     frames = {
         "tx": emu["frames"]["tx"] + (ctrl or {}).get("frames", {}).get("tx", 0),
         "rx": emu["frames"]["rx"] + (ctrl or {}).get("frames", {}).get("rx", 0),
-        "lost": lost,
+        "lost": emu["commands"]["lost"] + sensor_lost,
         "late": emu["commands"]["late"],
         "e2e_errors": e2e_errors,
         "incomplete_samples": (ctrl or {}).get("incomplete_samples", 0),
         "rejected": emu["rx_counters"]["rejected"]
         + sum(v for k, v in (ctrl or {}).get("rx_rejected", {}).items() if k != "other_axis"),
     }
-    cycles = max(1, emu["cycles"])
-    misses = emu["commands"].get("deadline_misses", emu["commands"]["late"])
+    return frames, e2e_all
+
+
+def run_criteria(sc: Scenario, emu: dict[str, Any], trace: dict[str, np.ndarray],
+                 track: dict[str, Any], est: dict[str, Any], lost: int,
+                 miss_rate: float) -> list[dict[str, Any]]:
+    """The scenario's pass criteria: the generic ones, then the motor kind's."""
     cr = sc.criteria
     kind = motors.get(sc.motor.kind)
-    est = estimates(sc, emu.get("estimates_series", {}), trace)
     est_criteria = [_criterion(f"estimate_{name}_rel_error", e["rel_error"],
                                cr.estimate_rel_error) for name, e in est.items()
                     if math.isfinite(cr.estimate_rel_error)]
@@ -282,8 +274,16 @@ def build_report(
     if math.isfinite(cr.torque_ripple) and kind.ripple:
         criteria.append(_criterion("torque_ripple", torque_ripple(sc, trace), cr.torque_ripple))
     if math.isfinite(cr.miss_rate):
-        criteria.append(_criterion("miss_rate", misses / cycles, cr.miss_rate))
-    problems = [*problems, *problems_of(sc, emu, ctrl, controller_expected),
+        criteria.append(_criterion("miss_rate", miss_rate, cr.miss_rate))
+    return criteria
+
+
+def judged_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None,
+                    run_problems: list[str], criteria: list[dict[str, Any]],
+                    controller_expected: bool) -> tuple[list[str], list[str]]:
+    """(problems, not_judged): every line naming its side; after the rig's overrun, what
+    would have blamed the controller is not judged."""
+    problems = [*run_problems, *problems_of(sc, emu, ctrl, controller_expected),
                 *second_senders(sc, emu, ctrl), *saturation_problems(emu),
                 *period_problems(sc, emu, ctrl)]
     not_judged: list[str] = []
@@ -292,6 +292,32 @@ def build_report(
         not_judged = [p for p in problems if side_of(p) == CONTROLLER]
         problems = [p for p in problems if side_of(p) != CONTROLLER]
         not_judged += [f"criterion {c['name']}" for c in criteria if not c["passed"]]
+    return problems, not_judged
+
+
+def build_report(
+    sc: Scenario,
+    bus: str,
+    emu: dict[str, Any],
+    ctrl: dict[str, Any] | None,
+    trace: dict[str, np.ndarray],
+    processes: dict[str, int | None],
+    wall_time_s: float,
+    problems: list[str],
+    controller_expected: bool = True,
+) -> dict[str, Any]:
+    """The report of a run: ``problems`` are the run's own lines (a signal, a wall timeout, a
+    process that died), each naming its side; how the nodes ended is added here."""
+    track = tracking(sc, trace)
+    frames, e2e_all = frame_counts(emu, ctrl)
+    cycles = max(1, emu["cycles"])
+    misses = emu["commands"].get("deadline_misses", emu["commands"]["late"])
+    cr = sc.criteria
+    kind = motors.get(sc.motor.kind)
+    est = estimates(sc, emu.get("estimates_series", {}), trace)
+    criteria = run_criteria(sc, emu, trace, track, est, frames["lost"], misses / cycles)
+    problems, not_judged = judged_problems(sc, emu, ctrl, problems, criteria,
+                                           controller_expected)
     safe_ok = cr.safe_state_allowed or not emu["safe_state"]["entered"]
     passed = all(c["passed"] for c in criteria) and not problems and safe_ok
     from drive_hil.describe import datasheet
