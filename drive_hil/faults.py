@@ -34,7 +34,7 @@ import dataclasses
 import heapq
 import math
 import random
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -381,3 +381,60 @@ def fault_table(faults: tuple[FaultConfig, ...], emu: dict[str, Any],
                                  else detected(f, receiver.get("e2e", {}), extra))
         out.append(entry)
     return out
+
+
+class FaultReactions:
+    """What the controller under test did about each injection (report.json
+    ``fault_reactions``): fault index -> reaction -> count, and the samples watched until the
+    answer to them comes (sample k -> [(fault index, direction)]).
+
+    Sensor faults: ``safe_answer`` (OutputEnable off), ``normal_answer``, or ``no_answer`` (it
+    answered a later sample, or nothing). Command faults (its command lost or spoiled):
+    ``sample_answered`` (a valid command for that sample came after all: an answer to the
+    sample offered again, a copy), ``later_sample_answered`` (its next valid command was for a
+    later sample), ``_safe`` appended when OutputEnable was off, or ``no_valid_answer``.
+    ``drive_request``: it asked for a reset after injections."""
+
+    def __init__(self) -> None:
+        self.counts: dict[int, dict[str, int]] = {}
+        self.watched: dict[int, list[tuple[int, str]]] = {}
+
+    @property
+    def watching(self) -> bool:
+        return bool(self.watched)
+
+    def watch(self, k: int, fault: int, direction: str) -> None:
+        """Sample k was hit by ``fault`` (direction "sensor" or "command")."""
+        entry = self.watched.setdefault(k, [])
+        if (fault, direction) not in entry:
+            entry.append((fault, direction))
+
+    def react(self, fault: int, what: str) -> None:
+        counts = self.counts.setdefault(fault, {})
+        counts[what] = counts.get(what, 0) + 1
+
+    def answered(self, k: int, enabled: bool) -> None:
+        """A valid command answering sample k came (OutputEnable on or off)."""
+        for j in [j for j in self.watched if j <= k]:
+            for fault, direction in self.watched.pop(j):
+                if direction == "sensor" and j == k:
+                    self.react(fault, "normal_answer" if enabled else "safe_answer")
+                elif direction == "sensor":
+                    self.react(fault, "no_answer")  # a later sample was answered instead
+                else:
+                    self.react(fault, ("sample_answered" if j == k
+                                       else "later_sample_answered") + ("" if enabled
+                                                                        else "_safe"))
+
+    def drive_request(self, faults: Iterable[int]) -> None:
+        """A reset was asked for after these faults were injected: the controller noticed."""
+        for fault in faults:
+            self.react(fault, "drive_request")
+
+    def final(self, injected: Iterable[int]) -> dict[int, dict[str, int]]:
+        """The reactions at the end: a watched sample no valid answer came for is one."""
+        for entries in self.watched.values():
+            for fault, direction in entries:
+                self.react(fault, "no_answer" if direction == "sensor" else "no_valid_answer")
+        self.watched.clear()
+        return {i: dict(sorted(self.counts.get(i, {}).items())) for i in sorted(injected)}

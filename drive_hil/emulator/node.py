@@ -37,7 +37,7 @@ from drive_hil.config import Scenario
 from drive_hil.emulator.adapters import PlantAdapter
 from drive_hil.emulator.load import LoadProfile
 from drive_hil.errors import Interrupted
-from drive_hil.faults import PlantFaults, WireFaults
+from drive_hil.faults import FaultReactions, PlantFaults, WireFaults
 from drive_hil.records import MemoryRecorder, StreamRecorder
 from drive_hil.timing import (
     Clock,
@@ -281,10 +281,8 @@ class EmulatorNode:
             self.link = FaultyReceiveLink(self.link, self.rx_wire, p.command.frame_id,
                                           p.command.length, p.COMMAND, lambda: self.sim_time,
                                           self.clock.wall_s, self._command_fault_injected)
-        #: what the controller under test did about each injection: fault index -> counts;
-        #: watched samples: k -> (fault index, direction) until the answer to k comes
-        self.reactions: dict[int, dict[str, int]] = {}
-        self._watch: dict[int, list[tuple[int, str]]] = {}
+        #: what the controller under test did about each injection
+        self.reactions = FaultReactions()
         self._watched_sensor_log = 0
         self.plant_faults = PlantFaults(scenario.faults, scenario.run.seed)
         self.saturation: dict[str, list[float]] = {}
@@ -369,15 +367,10 @@ class EmulatorNode:
         if len(self.wire.log) > self._watched_sensor_log:  # a sensor fault hit this sample
             k = self._unwrap(seq)
             for i, _ in self.wire.log[self._watched_sensor_log:]:
-                self._watch_sample(k, i, "sensor")
+                self.reactions.watch(k, i, "sensor")
             self._watched_sensor_log = len(self.wire.log)
 
     # ------------------------------------------------------------------ fault reactions
-    def _watch_sample(self, k: int, fault: int, direction: str) -> None:
-        entry = self._watch.setdefault(k, [])
-        if (fault, direction) not in entry:
-            entry.append((fault, direction))
-
     def _unwrap(self, seq: int) -> int:
         """The sample number k of a sequence number, near the current cycle."""
         return self.cycle + self.proto.seq_delta(seq, self.cycle % self.proto.seq_modulo)
@@ -388,34 +381,14 @@ class EmulatorNode:
             seq = int(self.proto.command.unpack(data)[self.i_answers])
         except Exception:  # not even a decodable command: nothing to watch
             return
-        self._watch_sample(self._unwrap(seq), fault, "command")
-
-    def _react(self, fault: int, what: str) -> None:
-        counts = self.reactions.setdefault(fault, {})
-        counts[what] = counts.get(what, 0) + 1
+        self.reactions.watch(self._unwrap(seq), fault, "command")
 
     def _answered(self, values: tuple[float, ...]) -> None:
-        """A valid command: if it answers a sample a fault hit, note what the controller did.
-        Sensor faults: ``safe_answer`` (OutputEnable 0), ``normal_answer``, or ``no_answer``
-        (it answered a later sample, or nothing). Command faults (its command lost or
-        spoiled): ``sample_answered`` (a valid command for that sample came after all: an
-        answer to the sample offered again, a copy), ``later_sample_answered`` (its next
-        valid command was for a later sample), ``_safe`` appended when OutputEnable was 0,
-        or ``no_valid_answer``. ``drive_request``: it asked for a reset after injections."""
-        if not self._watch:
-            return
-        k = self._unwrap(int(values[self.i_answers]))
-        for j in [j for j in self._watch if j <= k]:
-            for fault, direction in self._watch.pop(j):
-                enabled = int(values[self.i_enable]) == self.output_on
-                if direction == "sensor" and j == k:
-                    self._react(fault, "normal_answer" if enabled else "safe_answer")
-                elif direction == "sensor":
-                    self._react(fault, "no_answer")  # a later sample was answered instead
-                else:
-                    self._react(fault, ("sample_answered" if j == k
-                                        else "later_sample_answered")
-                                + ("" if enabled else "_safe"))
+        """A valid command: if it answers a sample a fault hit, note what the controller did
+        (drive_hil.faults.FaultReactions)."""
+        if self.reactions.watching:
+            self.reactions.answered(self._unwrap(int(values[self.i_answers])),
+                                    int(values[self.i_enable]) == self.output_on)
 
     def _saturated(self, signal: str, t: float) -> None:
         entry = self.saturation.get(signal)
@@ -472,7 +445,7 @@ class EmulatorNode:
                 self.rx.unknown_id += 1
             return None
         values = self._checked(Protocol.COMMAND, self.proto.command, data)
-        if values is not None and self._watch:
+        if values is not None and self.reactions.watching:
             self._answered(values)
         return values
 
@@ -534,8 +507,8 @@ class EmulatorNode:
         if values is not None and int(values[request]) == self.proto.request_code.RESET_FAULT:
             self.reset_requested = True
             # a reset asked for after faults were injected: the controller noticed
-            for fault in sorted({i for i, _ in self.wire.log} | {i for i, _ in self.rx_wire.log}):
-                self._react(fault, "drive_request")
+            self.reactions.drive_request(
+                sorted({i for i, _ in self.wire.log} | {i for i, _ in self.rx_wire.log}))
 
     # ------------------------------------------------------------------ safe state
     def _enter_safe(self, t: float, code: Any, reason: str) -> None:
@@ -773,12 +746,8 @@ class EmulatorNode:
                 "max_rate": self.sc.run.max_overrun_rate}
 
     def _final_reactions(self) -> dict[int, dict[str, int]]:
-        for entries in self._watch.values():  # no valid answer came for these samples
-            for fault, direction in entries:
-                self._react(fault, "no_answer" if direction == "sensor" else "no_valid_answer")
-        self._watch.clear()
-        injected = {i for i, _ in self.wire.log} | {i for i, _ in self.rx_wire.log}
-        return {i: dict(sorted(self.reactions.get(i, {}).items())) for i in sorted(injected)}
+        return self.reactions.final({i for i, _ in self.wire.log}
+                                    | {i for i, _ in self.rx_wire.log})
 
     def _series(self) -> dict[str, np.ndarray]:
         """Estimates as columns: t (simulated, at receipt) and each signal. A row is complete
