@@ -187,7 +187,12 @@ def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
                     carry = block[cut:]
                 n += _log_rows(logger, carry, channel)
         except OSError as exc:
-            raise _io_error(out / log_file, exc) from exc
+            # a log cut short can look whole (the writer closes it with a valid footer): it
+            # goes, and the spool, which holds every frame, stays
+            with contextlib.suppress(OSError):
+                (out / log_file).unlink()
+            raise RecordError(f"cannot write {out / log_file}: {exc.strerror or exc}; the "
+                              f"partial log was removed, its frames stay in {fpath}") from exc
         finally:
             del spool
         fpath.unlink()
@@ -197,7 +202,10 @@ def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
         try:
             np.savez_compressed(out / TRACE_NPZ, **trace)  # type: ignore[arg-type]
         except OSError as exc:
-            raise _io_error(out / TRACE_NPZ, exc) from exc
+            with contextlib.suppress(OSError):
+                (out / TRACE_NPZ).unlink()
+            raise RecordError(f"cannot write {out / TRACE_NPZ}: {exc.strerror or exc}; the "
+                              f"partial file was removed, the trace stays in {tpath}") from exc
         tpath.unlink()
     return n
 

@@ -26,3 +26,32 @@ def test_logs_are_on_channel_0_and_keep_extended_ids(tmp_path: Path, suffix: str
     assert [m.is_extended_id for m in msgs] == [False, True, False]
     assert {m.channel for m in msgs} == {0}
     assert [m.is_rx for m in msgs] == [False, True, True]
+
+
+def test_a_disk_that_fills_while_the_log_is_written_leaves_no_log_that_looks_whole(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    from drive_hil.records import FRAMES_SPOOL, RecordError
+
+    rec = StreamRecorder(tmp_path, ("t", "x"))
+    for i in range(2000):
+        rec.frame(i * 1e-3, 0x200, i.to_bytes(8, "little"), False)
+    rec.close()
+    written = [0]
+    real = can.BLFWriter.on_message_received
+
+    def fill_up(self, msg):  # type: ignore[no-untyped-def]
+        written[0] += 1
+        if written[0] > 500:  # the disk is full from here on
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(self, msg)
+
+    monkeypatch.setattr(can.BLFWriter, "on_message_received", fill_up)
+    with pytest.raises(RecordError) as err:
+        finalize(tmp_path, "frames.blf")
+    line = str(err.value)
+    assert "frames.blf: No space left on device" in line and "\n" not in line
+    assert "partial log was removed" in line
+    assert not (tmp_path / "frames.blf").exists()  # nothing that reads as a whole log
+    assert (tmp_path / FRAMES_SPOOL).stat().st_size > 0  # every frame is still there
