@@ -507,6 +507,9 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
                                                            emu.get("estimates_series"))]
     if "failed_side" not in report:
         report["failed_side"] = None if report.get("passed") else failed_side(problems)
+    # drive-hil run's own peak resident memory (its merging, report and plots), MiB
+    report["run_peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                                       1)
     report["exit_status"] = (2 if kids.signum is None and 2 in codes.values()
                              else exit_status(report, kids.signum))
     write_json(out / REPORT_JSON, clean(report))
