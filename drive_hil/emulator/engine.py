@@ -103,24 +103,18 @@ def compiled_cannot_run(node: EmulatorNode) -> str:
     return ""
 
 
-def run_realtime(node: EmulatorNode, x: tuple[float, ...], first: tuple[float, ...],
-                 first_sent_ns: int) -> int:
-    """Run the real-time loop in the chosen engine; returns the periods run."""
+def run_loop(node: EmulatorNode, x: tuple[float, ...], first: tuple[float, ...],
+             first_sent_ns: int) -> int:
+    """Run the scenario's loop (real time or lockstep) in the chosen engine; returns the
+    periods run."""
     choice = choose(node)
     node.engine = choice
-    if choice.name == "compiled":
+    if choice.name == "compiled":  # the compiled engine runs either mode
         return CompiledEngine(node).run(x, first, first_sent_ns)
-    return PythonEngine(node).run(x, first, first_sent_ns)
-
-
-def run_lockstep(node: EmulatorNode, x: tuple[float, ...], first: tuple[float, ...],
-                 first_sent_ns: int) -> int:
-    """Run the lockstep loop in the chosen engine; returns the periods run."""
-    choice = choose(node)
-    node.engine = choice
-    if choice.name == "compiled":
-        return CompiledEngine(node).run(x, first, first_sent_ns)
-    return PythonEngine(node).lockstep(x, first, first_sent_ns)
+    engine = PythonEngine(node)
+    if node.sc.run.mode == "realtime":
+        return engine.run(x, first, first_sent_ns)
+    return engine.lockstep(x, first, first_sent_ns)
 
 
 # ----------------------------------------------------------------------------- Python
@@ -366,13 +360,6 @@ _COUNTS = ("used", "late", "disabled", "saturated", "misses", "emulator_misses")
 _LOADS = {"none": 0, "constant": 1, "step": 2, "random": 3}
 
 
-def _message(codec: Any) -> tuple[int, int, int, int, tuple[tuple[Any, ...], ...]]:
-    """A codec's layout for the C codecs: every signal from the DBC, by position."""
-    sigs = tuple((s.start, s.length, s.signed, s.scale, s.offset, s.minimum, s.maximum)
-                 for s in codec.layouts)
-    return (codec.frame_id, codec.length, codec.counter_index, codec.index["E2E_CRC"], sigs)
-
-
 def plant_params(kind: str, par: Any) -> tuple[float, ...]:
     """A parameter dataclass as the compiled plant takes it, in its order."""
     from drive_hil.models.srm import PHASE_SHIFT
@@ -386,24 +373,13 @@ def plant_params(kind: str, par: Any) -> tuple[float, ...]:
 def engine_config(node: EmulatorNode) -> dict[str, Any]:
     """What the compiled engine needs of a node, its link and its plant (signals by name)."""
     from drive_hil.timing import Durations
-    from drive_hil.wire import mcast
-    from drive_hil.wire.frames import FLAG_FD
+    from drive_hil.wire.fastlink import layout, link_config
 
     sc, p, plant = node.sc, node.proto, node.plant
     link: Any = node.link
-    cfg: dict[str, Any] = {"fd": link.fileno(), "fd_frames": int(p.fd),
-                           "foreign_mask": int(node.foreign),
-                           "busy_poll_s": float(getattr(link, "busy_poll_s", 0.0))}
-    if isinstance(link, mcast.McastLink):
-        cfg.update(transport="udp", dest=(link.group, link.port), mp_head=mcast._HEAD,
-                   mp_id=mcast._ID, mp_flags=mcast._FLAGS_STD, mp_data=mcast._DATA,
-                   mp_tail_classic=mcast._TAIL_CLASSIC, mp_tail_fd=mcast._TAIL_FD,
-                   filter_ids=None if link._ids is None else tuple(sorted(link._ids)))
-    else:
-        cfg.update(transport="socketcan", filter_ids=None)
-    assert FLAG_FD == 8
+    cfg = link_config(link) | {"fd_frames": int(p.fd), "foreign_mask": int(node.foreign)}
     ci, ei = p.command.index, p.encoder.index
-    cfg.update(command=_message(p.command), encoder=_message(p.encoder),
+    cfg.update(command=layout(p.command), encoder=layout(p.encoder),
                ci_answers=ci["AnswersSeq"], ci_va=ci["Voltage_a"], ci_vb=ci["Voltage_b"],
                ci_vc=ci["Voltage_c"], ci_enable=ci["OutputEnable"], ei_seq=ei["SampleSeq"],
                ei_angle=ei["RotorAngle"], ei_speed=ei["RotorSpeed"],
@@ -416,7 +392,7 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
                    enc_counter=node.counters[p.SENSOR], cur_counter=0)
     else:
         ui = cur.index
-        cfg.update(currents=_message(cur), ui_seq=ui["SampleSeqLow"], ui_ia=ui["Current_a"],
+        cfg.update(currents=layout(cur), ui_seq=ui["SampleSeqLow"], ui_ia=ui["Current_a"],
                    ui_ib=ui["Current_b"], ui_ic=ui["Current_c"],
                    enc_counter=node.counters[p.ENCODER], cur_counter=node.counters[p.CURRENTS])
     speed_lo, speed_hi = p.encoder.limits["RotorSpeed"]
@@ -441,7 +417,7 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
     timing_values = [0.0] * len(p.timing.signal_names)
     for name, v in node.timing_values.items():
         timing_values[ti[name]] = float(v)
-    cfg.update(status=_message(p.status), timing=_message(p.timing), si_state=st["DriveState"],
+    cfg.update(status=layout(p.status), timing=layout(p.timing), si_state=st["DriveState"],
                si_fault=st["FaultCode"], si_time=st["SimTime"], si_missed=st["MissedCommands"],
                si_rx=st["RxErrors"], state_running=int(node.S.RUNNING),
                state_safe=int(node.S.SAFE_STATE), fault_none=int(node.F.NONE),

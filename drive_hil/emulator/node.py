@@ -644,16 +644,16 @@ class EmulatorNode:
             gc_was = gc.isenabled()
             gc.disable()
             try:
-                from drive_hil.emulator.engine import run_realtime
+                from drive_hil.emulator.engine import run_loop
 
-                n_done = run_realtime(self, x, first, sent_ns)
+                n_done = run_loop(self, x, first, sent_ns)
             finally:
                 if gc_was:
                     gc.enable()
         else:
-            from drive_hil.emulator.engine import run_lockstep
+            from drive_hil.emulator.engine import run_loop
 
-            n_done = run_lockstep(self, x, first, sent_ns)
+            n_done = run_loop(self, x, first, sent_ns)
         reason = "finished"
         if self.events and any(e["event"] == "safe_state" for e in self.events):
             reason = "safe_state" if self.state is self.S.SAFE_STATE else "finished"
