@@ -49,6 +49,8 @@ def torque_ripple(sc: Scenario, trace: dict[str, np.ndarray]) -> float | None:
     dw = np.array([ref(float(ti))[1] for ti in t])
     dt = float(t[1] - t[0])
     win = max(3, round(sc.criteria.ripple_window_s / dt) | 1)
+    if 2 * win >= t.size:  # too short to have a steady interval of one window: no value
+        return None
     te = trace["t_e"]
     mean = np.convolve(te, np.ones(win) / win, mode="same")
     steady = (np.abs(dw) < 1e-9) & (np.abs(w_ref) > 1e-6)

@@ -10,6 +10,7 @@ is not valid TOML is taken as a string (``--set load.kind=step``).
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import importlib.resources
 import math
 import tomllib
@@ -148,8 +149,11 @@ def resolve_scenario(name_or_path: str | Path) -> Path:
     stem = p.name[:-5] if p.name.endswith(".toml") else p.name
     if p.parent in (Path("."), Path("scenarios")) and stem in packaged:
         return packaged[stem]
+    close = difflib.get_close_matches(stem, packaged, n=1)
+    hint = (f"did you mean {close[0]}?" if close
+            else f"packaged: {', '.join(packaged)}")
     raise ConfigError(f"no scenario file {str(name_or_path)!r} and no packaged scenario of "
-                      f"that name; packaged: {', '.join(packaged)}")
+                      f"that name; {hint}")
 
 
 def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:

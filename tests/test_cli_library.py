@@ -199,10 +199,14 @@ def test_a_scenario_that_is_not_utf8_is_one_line_and_exit_2(tmp_path: Path) -> N
     assert len(lines) == 1 and "is not UTF-8" in lines[0], r.stderr
 
 
-def test_an_unknown_scenario_name_lists_the_packaged_ones() -> None:
+def test_an_unknown_scenario_name_answers_did_you_mean() -> None:
     r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "run", "pmsm_sed"],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
-    assert r.returncode == 2 and "packaged: pmsm_known" in r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and line.endswith("did you mean pmsm_seed?")
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "run", "zzz"],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "packaged: pmsm_known" in r.stderr  # nothing close: the list
 
 
 @pytest.mark.netns

@@ -151,3 +151,12 @@ def test_a_drift_the_motor_has_no_parameter_for_is_refused_and_its_own_changes_t
         drifted = np.load(tmp_path / name / "trace.npz")
         currents = ("i_1", "i_2", "i_3")
         assert any(not np.array_equal(plain[c], drifted[c]) for c in currents), name
+
+
+def test_a_run_shorter_than_two_ripple_windows_still_gives_a_report() -> None:
+    from drive_hil.api import run_in_process
+
+    rep = run_in_process("srm_trapezoid", overrides=["run.duration_s=0.02",
+                                                     "criteria.torque_ripple=0.5"])
+    assert rep.data["torque_ripple"] is None  # too short to judge, never an exception
+    assert rep.criterion("torque_ripple").value is None and rep.cycles == 200
