@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 from typing import NoReturn
 
 from drive_hil.argtypes import positive_float, positive_int
-from drive_hil.errors import HilError, Interrupted
+from drive_hil.errors import HilError, Interrupted, did_you_mean
 from drive_hil.jsonout import dumps
 
 EPILOG = "Exit status: 0 pass, 1 fail, 2 usage or configuration error."
@@ -23,6 +24,10 @@ class _Parser(argparse.ArgumentParser):
     """Usage errors in one line (the usage itself is one --help away)."""
 
     def error(self, message: str) -> NoReturn:
+        m = re.match(r"argument .*: invalid choice: '([^']*)' \(choose from (.*)\)$", message)
+        if m:  # a typo: the closest choice first
+            choices = re.findall(r"'([^']*)'", m.group(2))
+            message = f"{message}; {did_you_mean(m.group(1), choices).strip()}".rstrip("; ")
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

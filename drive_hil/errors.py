@@ -1,5 +1,10 @@
 """Errors a user can cause. The CLI turns them into one clear line and exit status 2."""
 
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+
 
 class HilError(Exception):
     """Base class of drive-hil's user-facing errors."""
@@ -27,3 +32,10 @@ class Interrupted(BaseException):
     def __init__(self, signum: int) -> None:
         super().__init__(signum)
         self.signum = signum
+
+
+def did_you_mean(word: str, choices: Iterable[str]) -> str:
+    """"did you mean X? " for the closest of ``choices`` (stdlib difflib), else "": the start
+    of a one-line error's hint, before its list of what is known."""
+    close = difflib.get_close_matches(word, list(choices), n=1)
+    return f"did you mean {close[0]}? " if close else ""

@@ -21,7 +21,7 @@ from typing import Any
 
 from drive_hil import motors
 from drive_hil.config import MotorConfig, Scenario
-from drive_hil.errors import ConfigError
+from drive_hil.errors import ConfigError, did_you_mean
 from drive_hil.faults import WIRE_FAULTS, validate_faults
 from drive_hil.units import RPM
 from drive_hil.wire.protocol import Protocol
@@ -97,7 +97,8 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
     if unknown:
         where = f"[{prefix}]" if prefix else "top level"
         raise ConfigError(
-            f"unknown key {', '.join(unknown)} in {where}; known: {', '.join(sorted(fields))}"
+            f"unknown key {', '.join(unknown)} in {where}; {did_you_mean(unknown[0], fields)}"
+            f"known: {', '.join(sorted(fields))}"
         )
     kwargs = {}
     for name, value in data.items():

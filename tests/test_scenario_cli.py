@@ -147,3 +147,17 @@ def test_a_log_file_in_a_missing_folder_is_made_before_the_run(tmp_path: Path) -
 def test_every_subcommand_has_help(sub: str) -> None:
     r = _cli(sub, "--help")
     assert r.returncode == 0 and "--bus" in r.stdout and "--set" in r.stdout
+
+
+@pytest.mark.parametrize(("args", "hint"), [
+    (["runn", "pmsm_seed"], "did you mean run?"),
+    (["run", "pmsm_seed", "--set", "run.duraton_s=1"], "did you mean duration_s?"),
+    (["run", "pmsm_seed", "--bus", "udp_multicast:239.74.163.2,hop_limt=1"],
+     "did you mean hop_limit?"),
+])
+def test_a_typo_gets_did_you_mean_in_one_line(args: list[str], hint: str) -> None:
+    root = Path(__file__).resolve().parent.parent
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", *args], capture_output=True,
+                       text=True, timeout=60, cwd=root)
+    (line,) = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and hint in line, line

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from drive_hil.errors import ConfigError
+from drive_hil.errors import ConfigError, did_you_mean
 
 _OPS: dict[str, Callable[[float, float], bool]] = {
     ">=": operator.ge, "<=": operator.le, "==": operator.eq, "!=": operator.ne,
@@ -90,8 +90,8 @@ def parse_threshold(text: str) -> Threshold:
                           f"deadline_misses>0")
     name, op, value = m.groups()
     if name not in METRICS:
-        raise ConfigError(f"--fail-on {text!r}: unknown metric {name}; known: "
-                          f"{', '.join(METRICS)}")
+        raise ConfigError(f"--fail-on {text!r}: unknown metric {name}; "
+                          f"{did_you_mean(name, METRICS)}known: {', '.join(METRICS)}")
     try:
         number = float(value)
     except ValueError:

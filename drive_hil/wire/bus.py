@@ -23,7 +23,7 @@ from typing import Any
 
 import can
 
-from drive_hil.errors import BusSpecError, LeakRefused
+from drive_hil.errors import BusSpecError, LeakRefused, did_you_mean
 from drive_hil.wire.frames import BusLink, FrameLink, receive_filters
 from drive_hil.wire.mcast import DEFAULT_PORT as DEFAULT_MULTICAST_PORT
 from drive_hil.wire.mcast import McastLink
@@ -121,6 +121,7 @@ def _check_options(interface: str, options: dict[str, Any], spec: str) -> None:
         taker = ("drive-hil's link (link=python-can passes options to python-can)" if lean
                  else f"python-can's {interface} interface")
         raise BusSpecError(f"unknown bus option {', '.join(unknown)} in {spec!r}: "
+                           f"{did_you_mean(unknown[0], known)}"
                            f"{taker} takes {', '.join(sorted(known))}")
 
 
@@ -294,7 +295,8 @@ def open_link(spec: str | BusSpec, *, lan: bool = False, axis: int = 0,
         unknown = sorted(set(opts) - {"hop_limit"})
         if unknown:
             raise BusSpecError(f"unknown bus option {', '.join(unknown)} for {bs.interface} "
-                               f"(drive-hil's link takes {', '.join(LINK_OPTIONS)}; "
+                               f"({did_you_mean(unknown[0], LINK_OPTIONS)}"
+                               f"drive-hil's link takes {', '.join(LINK_OPTIONS)}; "
                                "link=python-can passes options to python-can)")
         if bs.interface == "socketcan":
             if not socketcan_up(bs.channel):
