@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print only the verdict line")
     p.add_argument("--json", action="store_true",
                    help="print report.json on stdout instead of the summary (for CI)")
+    p.add_argument("--junit", default=None, metavar="FILE",
+                   help="also write the verdict as JUnit XML (one testcase per criterion), "
+                        "for Jenkins, GitLab and GitHub")
     p.add_argument("--netns", default=None, metavar="NAME",
                    help="udp_multicast: run in the named network namespace NAME (made and "
                         "removed by the run unless it exists), so that a live view can join "
@@ -321,6 +324,10 @@ def _scenario_command(args: argparse.Namespace, argv: list[str]) -> int:
         return runner.reexec_in_namespace(_replace_bus(list(argv), str(spec)))
     report = runner.run_scenario(sc, spec, out, args.sets, args.lan, not args.no_plots,
                                  sys.stderr.isatty(), args.wall_timeout)
+    if args.junit:
+        from drive_hil import junit
+
+        junit.write(args.junit, [report])
     if args.json:
         print(dumps(report))
     else:
