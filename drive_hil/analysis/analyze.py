@@ -125,17 +125,28 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
     t = fr.t[order]
     ids, data, dlc = fr.id[order], fr.data[order], fr.dlc[order]
     ext, fd, brs, special = fr.extended[order], fr.fd[order], fr.brs[order], fr.special[order]
-    duration = float(t[-1] - t[0])
-    res["duration_s"] = duration
+    res["duration_s"] = float(t[-1] - t[0])
     res["run_mode"], res["clock"] = run_mode(ids, data, dlc, db)
+    valid = ~special
+    times = _frame_times(ids, data, dlc, ext, fd, brs, valid, bitrate, data_bitrate)
+    _bus_load(res, t, times, bitrate, bool(fd.any()))
+    streams = _messages(res, db, t, ids, data, dlc, ext, valid, cycle_tolerance,
+                        cycle_override_s)
+    res["error_or_remote_frames"] = int(special.sum())
+    _latency_section(res, db, t, data, streams, deadline_s, cycle_override_s)
+    return res
 
-    # ------------------------------------------------------------ bus load, exact lengths
+
+def _frame_times(ids: np.ndarray, data: np.ndarray, dlc: np.ndarray, ext: np.ndarray,
+                 fd: np.ndarray, brs: np.ndarray, valid: np.ndarray, bitrate: float,
+                 data_bitrate: float | None) -> dict[str, np.ndarray]:
+    """Each frame's time on the bus: exact (its own stuff bits), nominal, worst case."""
+    n = ids.size
     nominal_bits = np.zeros(n, dtype=np.float64)
     exact_time = np.zeros(n, dtype=np.float64)
     nominal_time = np.zeros(n, dtype=np.float64)
     worst_time = np.zeros(n, dtype=np.float64)
     fast_rate = data_bitrate or bitrate
-    valid = ~special
     for is_ext in (False, True):
         for is_fd in (False, True):
             for size in np.unique(dlc[valid & (ext == is_ext) & (fd == is_fd)]):
@@ -154,17 +165,27 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
                     nominal_time[sel] = B.nominal_bits(int(size), is_ext) / bitrate
                     worst_time[sel] = B.worst_case_bits(int(size), is_ext) / bitrate
                     nominal_bits[sel] = B.nominal_bits(int(size), is_ext)
+    return {"exact": exact_time, "nominal": nominal_time, "worst": worst_time,
+            "nominal_bits": nominal_bits}
+
+
+def _bus_load(res: dict[str, Any], t: np.ndarray, times: dict[str, np.ndarray],
+              bitrate: float, any_fd: bool) -> None:
+    """res["bus_load"] and the 100 ms windows."""
+    duration = res["duration_s"]
+    exact_time = times["exact"]
+
     # one frame, or frames all at one instant, span no time: no load figure (never NaN)
     def per_span(busy: np.ndarray) -> float | None:
         return float(busy.sum() / duration) if duration > 0 else None
 
     res["bus_load"] = {
         "exact": per_span(exact_time),
-        "nominal": per_span(nominal_time),
-        "worst_case": per_span(worst_time),
-        "bits_exact": float((exact_time * bitrate).sum()) if not fd.any() else None,
-        "stuff_bits": float((exact_time * bitrate).sum() - nominal_bits.sum())
-        if not fd.any() else None,
+        "nominal": per_span(times["nominal"]),
+        "worst_case": per_span(times["worst"]),
+        "bits_exact": float((exact_time * bitrate).sum()) if not any_fd else None,
+        "stuff_bits": float((exact_time * bitrate).sum() - times["nominal_bits"].sum())
+        if not any_fd else None,
     }
     window = 0.1
     full = int(duration // window)
@@ -183,11 +204,17 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
         res["bus_load"]["max_window"] = (float(per[:full].max() / window) if full
                                          else res["bus_load"]["exact"])
 
-    # ------------------------------------------------------------ per message
+
+def _messages(res: dict[str, Any], db: Any, t: np.ndarray, ids: np.ndarray,
+              data: np.ndarray, dlc: np.ndarray, ext: np.ndarray, valid: np.ndarray,
+              cycle_tolerance: float, cycle_override_s: float | None
+              ) -> dict[tuple[str, int], np.ndarray]:
+    """res["messages"] (per DBC message and axis) and res["unknown_ids"]; returns each
+    message's frames (rows of the sorted log) by (name, axis)."""
     by_base: dict[int, Any] = {m.frame_id: m for m in db.messages}
     messages: dict[str, Any] = {}
     streams: dict[tuple[str, int], np.ndarray] = {}
-    known = np.zeros(n, dtype=bool)
+    known = np.zeros(ids.size, dtype=bool)
     for base_id, m in by_base.items():
         for axis in range(AXIS_MASK + 1):
             fid = base_id | axis
@@ -195,55 +222,67 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
             if sel.size == 0:
                 continue
             known[sel] = True
-            key = message_key(m.name, axis)
             streams[(m.name, axis)] = sel
-            tt = t[sel]
-            iv = np.diff(tt)
             cyc = cycle_override_s if (cycle_override_s and m.name != "EmulatorStatus"
                                        and m.name != "ControllerEstimates") else cycle_time_s(m)
-            entry: dict[str, Any] = {"id": fid, "count": int(sel.size),
-                                     "cycle_time_s": _stats(iv), "expected_cycle_s": cyc}
-            if cyc:
-                lo, hi = (1 - cycle_tolerance) * cyc, (1 + cycle_tolerance) * cyc
-                entry["cycle_violations"] = int(((iv < lo) | (iv > hi)).sum())
-                gaps = iv > 2 * cyc
-                entry["gaps"] = int(gaps.sum())
-                entry["max_gap_s"] = float(iv.max()) if iv.size else None
-            else:
-                entry["cycle_violations"] = None
-            rows = data[sel, :max(8, m.length)]
-            good_len = dlc[sel] == m.length
-            sig_names = {s.name for s in m.signals}
-            if {"E2E_CRC", "E2E_Counter"} <= sig_names:
-                crc_good = good_len & (e2e_p01_crc(rows, np.full(sel.size, fid)) == rows[:, 0])
-                counter = (rows[:, 1] & 0x0F).astype(np.int64)
-                entry["e2e"] = _e2e_states(counter, crc_good)
-            entry["wrong_length"] = int((~good_len).sum())
-            raw64 = _words(rows)
-            ranges = {}
-            mux_sig = next((s for s in m.signals if s.is_multiplexer), None)
-            mux_vals = _signal_values(raw64, mux_sig) if mux_sig is not None else None
-            for s in m.signals:
-                if s.name in ("E2E_CRC", "E2E_Counter") or s.byte_order != "little_endian":
-                    continue
-                vals = _signal_values(raw64[good_len], s)
-                if s.multiplexer_ids and mux_vals is not None:
-                    vals = vals[np.isin(mux_vals[good_len], s.multiplexer_ids)]
-                if vals.size:
-                    lo_d = s.minimum if s.minimum is not None else -np.inf
-                    hi_d = s.maximum if s.maximum is not None else np.inf
-                    ranges[s.name] = {"min": float(vals.min()), "max": float(vals.max()),
-                                      "out_of_range": int(((vals < lo_d) | (vals > hi_d)).sum()),
-                                      "unit": s.unit}
-            entry["signals"] = ranges
-            messages[key] = entry
+            messages[message_key(m.name, axis)] = _message_entry(
+                m, fid, t[sel], data[sel, :max(8, m.length)], dlc[sel], cyc, cycle_tolerance)
     res["messages"] = messages
     unknown = valid & ~known
     uid, ucount = np.unique(ids[unknown], return_counts=True)
     res["unknown_ids"] = {hex(int(i)): int(c) for i, c in zip(uid, ucount, strict=True)}
-    res["error_or_remote_frames"] = int(special.sum())
+    return streams
 
-    # ------------------------------------------------------------ latency by sequence number
+
+def _message_entry(m: Any, fid: int, tt: np.ndarray, rows: np.ndarray, dlc: np.ndarray,
+                   cyc: float | None, cycle_tolerance: float) -> dict[str, Any]:
+    """One message's count, cycle times and violations, E2E states, lengths and signals."""
+    iv = np.diff(tt)
+    entry: dict[str, Any] = {"id": fid, "count": int(tt.size),
+                             "cycle_time_s": _stats(iv), "expected_cycle_s": cyc}
+    if cyc:
+        lo, hi = (1 - cycle_tolerance) * cyc, (1 + cycle_tolerance) * cyc
+        entry["cycle_violations"] = int(((iv < lo) | (iv > hi)).sum())
+        gaps = iv > 2 * cyc
+        entry["gaps"] = int(gaps.sum())
+        entry["max_gap_s"] = float(iv.max()) if iv.size else None
+    else:
+        entry["cycle_violations"] = None
+    good_len = dlc == m.length
+    sig_names = {s.name for s in m.signals}
+    if {"E2E_CRC", "E2E_Counter"} <= sig_names:
+        crc_good = good_len & (e2e_p01_crc(rows, np.full(tt.size, fid)) == rows[:, 0])
+        counter = (rows[:, 1] & 0x0F).astype(np.int64)
+        entry["e2e"] = _e2e_states(counter, crc_good)
+    entry["wrong_length"] = int((~good_len).sum())
+    entry["signals"] = _signal_ranges(m, _words(rows), good_len)
+    return entry
+
+
+def _signal_ranges(m: Any, raw64: np.ndarray, good_len: np.ndarray) -> dict[str, Any]:
+    """Min, max and out-of-range count of each decoded signal."""
+    ranges = {}
+    mux_sig = next((s for s in m.signals if s.is_multiplexer), None)
+    mux_vals = _signal_values(raw64, mux_sig) if mux_sig is not None else None
+    for s in m.signals:
+        if s.name in ("E2E_CRC", "E2E_Counter") or s.byte_order != "little_endian":
+            continue
+        vals = _signal_values(raw64[good_len], s)
+        if s.multiplexer_ids and mux_vals is not None:
+            vals = vals[np.isin(mux_vals[good_len], s.multiplexer_ids)]
+        if vals.size:
+            lo_d = s.minimum if s.minimum is not None else -np.inf
+            hi_d = s.maximum if s.maximum is not None else np.inf
+            ranges[s.name] = {"min": float(vals.min()), "max": float(vals.max()),
+                              "out_of_range": int(((vals < lo_d) | (vals > hi_d)).sum()),
+                              "unit": s.unit}
+    return ranges
+
+
+def _latency_section(res: dict[str, Any], db: Any, t: np.ndarray, data: np.ndarray,
+                     streams: dict[tuple[str, int], np.ndarray], deadline_s: float | None,
+                     cycle_override_s: float | None) -> None:
+    """Latency by sequence number, per axis and overall, and the deadline misses."""
     lat_all: list[np.ndarray] = []
     res["latency_by_axis"] = {}
     for axis in range(AXIS_MASK + 1):
@@ -270,7 +309,6 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
         counts, edges = np.histogram(np.clip(lat * 1e6, 0, hi), bins=40, range=(0, hi))
         res["latency_histogram"] = {"edges_us": [float(e) for e in edges],
                                     "counts": [int(c) for c in counts]}
-    return res
 
 
 def _us(lat: np.ndarray) -> dict[str, float | int | None]:
