@@ -138,6 +138,33 @@ def measured_response(t: np.ndarray, period: float, c_s: float) -> float | None:
     return float(delay.max() - delay.min() + c_s)
 
 
+def _wcrt_of_log(res: dict[str, Any], fr: Any, db: Any, args: argparse.Namespace,
+                 cyc: float | None) -> None:
+    """--wcrt: the message set's bounds beside each message's measured worst response."""
+    axes = sorted({int(m["id"]) & 7 for m in res["messages"].values()}) or [0]
+    present = {name.split("/")[0] for name in res["messages"]}
+    periods = {m.name: (cyc if cyc and m.name in ("VoltageCommand", "EncoderSample",
+                                                   "PhaseCurrents", "SensorSample")
+                        else None)
+               or cycle_time_s(m) for m in db.messages if m.name in present}
+    w = analyse(message_set(db, max(axes) + 1, args.jitter_us * 1e-6,
+                            {k: v for k, v in periods.items() if v}), args.bitrate,
+                data_bitrate=args.data_bitrate)
+    res["wcrt"] = {"utilization": w["utilization"], "schedulable": w["schedulable"]}
+    order = np.argsort(fr.t)
+    ts, ids = fr.t[order], fr.id[order]
+    for name, m in res["messages"].items():
+        bound = w["messages"].get(name)
+        if bound is None:
+            continue
+        meas = measured_response(ts[ids == m["id"]], bound["period_s"], bound["c_s"])
+        m["wcrt"] = {"bound_s": bound["wcrt_s"], "measured_s": meas,
+                     "exceeds_bound": bool(meas is not None and bound["wcrt_s"] is not None
+                                           and meas > bound["wcrt_s"])}
+    res["wcrt"]["exceeded"] = [n for n, m in res["messages"].items()
+                               if m.get("wcrt", {}).get("exceeds_bound")]
+
+
 def run_analyze(args: argparse.Namespace) -> int:
     from drive_hil.analysis.analyze import analyze
     from drive_hil.analysis.logs import read_log
@@ -153,28 +180,7 @@ def run_analyze(args: argparse.Namespace) -> int:
                   args.deadline_us * 1e-6 if args.deadline_us else None, cyc)
     res["log"] = str(args.log)
     if args.wcrt:
-        axes = sorted({int(m["id"]) & 7 for m in res["messages"].values()}) or [0]
-        present = {name.split("/")[0] for name in res["messages"]}
-        periods = {m.name: (cyc if cyc and m.name in ("VoltageCommand", "EncoderSample",
-                                                       "PhaseCurrents", "SensorSample")
-                            else None)
-                   or cycle_time_s(m) for m in db.messages if m.name in present}
-        w = analyse(message_set(db, max(axes) + 1, args.jitter_us * 1e-6,
-                                {k: v for k, v in periods.items() if v}), args.bitrate,
-                    data_bitrate=args.data_bitrate)
-        res["wcrt"] = {"utilization": w["utilization"], "schedulable": w["schedulable"]}
-        order = np.argsort(fr.t)
-        ts, ids = fr.t[order], fr.id[order]
-        for name, m in res["messages"].items():
-            bound = w["messages"].get(name)
-            if bound is None:
-                continue
-            meas = measured_response(ts[ids == m["id"]], bound["period_s"], bound["c_s"])
-            m["wcrt"] = {"bound_s": bound["wcrt_s"], "measured_s": meas,
-                         "exceeds_bound": bool(meas is not None and bound["wcrt_s"] is not None
-                                               and meas > bound["wcrt_s"])}
-        res["wcrt"]["exceeded"] = [n for n, m in res["messages"].items()
-                                   if m.get("wcrt", {}).get("exceeds_bound")]
+        _wcrt_of_log(res, fr, db, args, cyc)
     if args.out:
         from drive_hil.analysis.report_out import write_outputs
 
