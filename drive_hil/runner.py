@@ -443,8 +443,6 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
                  plots: bool, progress: bool, wall_timeout_s: float) -> dict[str, Any]:
     """Start both nodes, wait (bounded), merge their outputs; returns the report (its
     ``exit_status`` is what ``drive-hil run`` exits with)."""
-    from drive_hil.report import build_report
-
     if spec.interface == "virtual":
         raise BusSpecError(
             "the virtual interface connects buses inside one process only; `drive-hil run` "
@@ -457,6 +455,32 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     # and an axis another emulator runs on is refused before a node of ours talks on it
     check_axis_free(sc, spec, _link(sc, spec, lan, "emulator"))
     t0 = time.monotonic()
+    kids, codes = _run_nodes(sc, spec, out, sets, lan, progress, t0 + wall_timeout_s)
+    wall = time.monotonic() - t0
+    problems = [why for r, c in codes.items() if (why := _describe_exit(r, c))]
+    ended_by = ("interrupted" if kids.signum is not None
+                else "wall_timeout" if kids.timed_out else None)
+    if kids.timed_out:
+        problems.insert(0, f"rig: wall timeout: the run was stopped after {wall_timeout_s:g} s")
+    if kids.signum is not None:
+        problems.insert(0, f"rig: interrupted by {signal.Signals(kids.signum).name}")
+    pids: dict[str, int | None] = {r: proc.pid for r, proc in kids.procs.items()}
+    report = _merge(sc, spec, out, plots, wall, pids, problems, ended_by)
+    if "failed_side" not in report:
+        report["failed_side"] = None if report.get("passed") else failed_side(problems)
+    # drive-hil run's own peak resident memory (its merging, report and plots), MiB
+    report["run_peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                                       1)
+    report["exit_status"] = (2 if kids.signum is None and 2 in codes.values()
+                             else exit_status(report, kids.signum))
+    write_json(out / REPORT_JSON, clean(report))
+    return report
+
+
+def _run_nodes(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: bool,
+               progress: bool, deadline: float) -> tuple[_Children, dict[str, int | None]]:
+    """Both node processes, until they end or the deadline; signals to run reach them, and
+    nothing outlives this."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     kids = _Children()
     old = {s: signal.signal(s, kids.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -466,53 +490,43 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
         if progress:
             emu_cmd.append("--progress")
         kids.start("emulator", emu_cmd, env)
-        codes = kids.wait(t0 + wall_timeout_s)
+        codes = kids.wait(deadline)
     finally:
         kids.signal_all(signal.SIGKILL)  # nothing outlives run, whatever happened
         for proc in kids.procs.values():
             proc.wait()
         for s, h in old.items():
             signal.signal(s, h)
-    wall = time.monotonic() - t0
-    pids: dict[str, int | None] = {r: proc.pid for r, proc in kids.procs.items()}
-    problems = [why for r, c in codes.items() if (why := _describe_exit(r, c))]
-    ended_by = ("interrupted" if kids.signum is not None
-                else "wall_timeout" if kids.timed_out else None)
-    if kids.timed_out:
-        problems.insert(0, f"rig: wall timeout: the run was stopped after {wall_timeout_s:g} s")
-    if kids.signum is not None:
-        problems.insert(0, f"rig: interrupted by {signal.Signals(kids.signum).name}")
+    return kids, codes
+
+
+def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
+           pids: dict[str, int | None], problems: list[str], ended_by: str | None
+           ) -> dict[str, Any]:
+    """The nodes' outputs merged: the log and trace.npz from the spools, the report (a
+    minimal one when the emulator wrote nothing), the plots."""
+    from drive_hil.report import build_report
+
     log_frames = finalize(out, sc.run.log_file) if has_spools(out) else None
     emu = _read_json(out / EMULATOR_JSON)
     ctrl = _read_json(out / CONTROLLER_JSON)
     trace = _load_trace(out)
-    if emu is not None:
-        emu["estimates_series"] = _load_npz(out / ESTIMATES_NPZ)
     if emu is None:
         problems.append("rig: the emulator wrote no results"
                         + (" (its frames and trace up to the end are kept)" if log_frames
                            else ""))
-        report: dict[str, Any] = {"scenario": sc.name, "passed": False, "problems": problems,
-                                  "ended_by": ended_by or "emulator_failed",
-                                  "processes": pids, "log_frames": log_frames,
-                                  "log_file": str(out / sc.run.log_file)}
-    else:
-        report = build_report(sc, str(spec), emu, ctrl, trace, pids, wall, problems)
-        report["ended_by"] = ended_by or emu.get("exit_reason")
-        report["log_file"] = str(out / sc.run.log_file)
-        if plots and trace["t"].size:
-            from drive_hil.plots import write_plots
+        return {"scenario": sc.name, "passed": False, "problems": problems,
+                "ended_by": ended_by or "emulator_failed", "processes": pids,
+                "log_frames": log_frames, "log_file": str(out / sc.run.log_file)}
+    emu["estimates_series"] = _load_npz(out / ESTIMATES_NPZ)
+    report = build_report(sc, str(spec), emu, ctrl, trace, pids, wall, problems)
+    report["ended_by"] = ended_by or emu.get("exit_reason")
+    report["log_file"] = str(out / sc.run.log_file)
+    if plots and trace["t"].size:
+        from drive_hil.plots import write_plots
 
-            report["plots"] = [str(p) for p in write_plots(sc, trace, out,
-                                                           emu.get("estimates_series"))]
-    if "failed_side" not in report:
-        report["failed_side"] = None if report.get("passed") else failed_side(problems)
-    # drive-hil run's own peak resident memory (its merging, report and plots), MiB
-    report["run_peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                                       1)
-    report["exit_status"] = (2 if kids.signum is None and 2 in codes.values()
-                             else exit_status(report, kids.signum))
-    write_json(out / REPORT_JSON, clean(report))
+        report["plots"] = [str(p) for p in write_plots(sc, trace, out,
+                                                       emu.get("estimates_series"))]
     return report
 
 
