@@ -455,15 +455,32 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     # and an axis another emulator runs on is refused before a node of ours talks on it
     check_axis_free(sc, spec, _link(sc, spec, lan, "emulator"))
     t0 = time.monotonic()
-    kids, codes = _run_nodes(sc, spec, out, sets, lan, progress, t0 + wall_timeout_s)
+    kids = _Children()
+    # run's own handlers stay until its report is written: a signal while it merges (a
+    # terminal's Ctrl-C reaches the whole group, at any moment) never loses the report
+    old = {s: signal.signal(s, kids.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _run_and_report(sc, spec, out, sets, lan, plots, progress, wall_timeout_s,
+                               kids, t0)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _run_and_report(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: bool,
+                    plots: bool, progress: bool, wall_timeout_s: float, kids: _Children,
+                    t0: float) -> dict[str, Any]:
+    codes = _run_nodes(kids, sc, spec, out, sets, lan, progress, t0 + wall_timeout_s)
+    # a signal from here on came after the run: it is remembered, the verdict stands
+    signum = kids.signum
     wall = time.monotonic() - t0
     problems = [why for r, c in codes.items() if (why := _describe_exit(r, c))]
-    ended_by = ("interrupted" if kids.signum is not None
+    ended_by = ("interrupted" if signum is not None
                 else "wall_timeout" if kids.timed_out else None)
     if kids.timed_out:
         problems.insert(0, f"rig: wall timeout: the run was stopped after {wall_timeout_s:g} s")
-    if kids.signum is not None:
-        problems.insert(0, f"rig: interrupted by {signal.Signals(kids.signum).name}")
+    if signum is not None:
+        problems.insert(0, f"rig: interrupted by {signal.Signals(signum).name}")
     pids: dict[str, int | None] = {r: proc.pid for r, proc in kids.procs.items()}
     report = _merge(sc, spec, out, plots, wall, pids, problems, ended_by)
     if "failed_side" not in report:
@@ -471,19 +488,17 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     # drive-hil run's own peak resident memory (its merging, report and plots), MiB
     report["run_peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                                        1)
-    report["exit_status"] = (2 if kids.signum is None and 2 in codes.values()
-                             else exit_status(report, kids.signum))
+    report["exit_status"] = (2 if signum is None and 2 in codes.values()
+                             else exit_status(report, signum))
     write_json(out / REPORT_JSON, clean(report))
     return report
 
 
-def _run_nodes(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: bool,
-               progress: bool, deadline: float) -> tuple[_Children, dict[str, int | None]]:
-    """Both node processes, until they end or the deadline; signals to run reach them, and
-    nothing outlives this."""
+def _run_nodes(kids: _Children, sc: Scenario, spec: BusSpec, out: Path, sets: list[str],
+               lan: bool, progress: bool, deadline: float) -> dict[str, int | None]:
+    """Both node processes, until they end or the deadline (signals to run reach them
+    through ``kids``); nothing outlives this."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    kids = _Children()
-    old = {s: signal.signal(s, kids.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         kids.start("controller", _node_cmd("controller", sc, spec, out, sets, lan), env)
         emu_cmd = _node_cmd("emulator", sc, spec, out, sets, lan)
@@ -495,9 +510,7 @@ def _run_nodes(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: boo
         kids.signal_all(signal.SIGKILL)  # nothing outlives run, whatever happened
         for proc in kids.procs.values():
             proc.wait()
-        for s, h in old.items():
-            signal.signal(s, h)
-    return kids, codes
+    return codes
 
 
 def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
