@@ -114,17 +114,10 @@ def test_the_wheel_ships_the_dbc_the_scenarios_and_one_package(wheel: Path) -> N
 @needs_netns
 def test_from_a_wheel_in_a_fresh_venv_in_a_folder_that_shadows_everything(
         wheel: Path, tmp_path: Path) -> None:
-    venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
-    py = venv / "bin" / "python"
-    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index",
-                        str(wheel)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
     # the dependencies (python-can, cantools, ...) from this test's environment, not drive-hil
-    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
-                          capture_output=True, text=True, check=True).stdout.strip()
-    deps = [p for p in sys.path if p.endswith("site-packages")]
-    Path(site, "deps-from-the-test-env.pth").write_text("\n".join(deps) + "\n")
+    venv, site_dir = _fresh_venv(wheel, tmp_path)
+    py = venv / "bin" / "python"
+    site = str(site_dir)
     work = tmp_path / "project"
     work.mkdir()
     for name in ("controller", "emulator", "hil"):
