@@ -39,11 +39,16 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
     log = tmp_path / "candump.log"
     with log.open("w") as logf:
         line_buffered = ["stdbuf", "-oL"] if shutil.which("stdbuf") else []
-        dump = subprocess.Popen([*line_buffered, "candump", "-L", "vcan0"], stdout=logf)
+        # candump is a third party outside the loop: in an emulated VM the compiled lockstep
+        # loop outpaces its line-by-line writing, so it gets a receive buffer that holds the
+        # whole run, and the loop a blocking receive that leaves it the CPU
+        dump = subprocess.Popen([*line_buffered, "candump", "-L", "-r", str(16 << 20), "vcan0"],
+                                stdout=logf)
         emu = subprocess.Popen(
             [sys.executable, "-m", "drive_hil.cli", "emulator", "scenarios/pmsm_seed.toml", "--bus",
              "socketcan:vcan0", "--out", str(out), "--report",
-             "--set", "criteria.estimate_rel_error=inf"], cwd=ROOT)
+             "--set", "criteria.estimate_rel_error=inf", "--set", "run.busy_poll_us=0"],
+            cwd=ROOT)
         ctrl = subprocess.Popen([str(build / "c_controller"), "vcan0"],
                                 stdout=subprocess.PIPE, text=True)
         # wait until the emulator runs (its sensor frames are in the log; in the VM, starting
