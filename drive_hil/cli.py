@@ -322,6 +322,12 @@ def _scenario_command(args: argparse.Namespace, argv: list[str]) -> int:
     if runner.needs_namespace(spec, args.lan):
         # same command, resolved bus, inside a private namespace
         return runner.reexec_in_namespace(_replace_bus(list(argv), str(spec)))
+    import signal
+
+    # run_scenario takes SIGINT and SIGTERM for the run and puts these back after: a stop
+    # signal that comes once the run is judged (a group Ctrl-C, late) is ignored
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
     report = runner.run_scenario(sc, spec, out, args.sets, args.lan, not args.no_plots,
                                  sys.stderr.isatty(), args.wall_timeout)
     if args.junit:
