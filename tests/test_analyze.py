@@ -183,6 +183,54 @@ def _write(path: Path, msgs: list[can.Message]) -> Path:
     return path
 
 
+def test_answers_to_queued_offers_of_one_sample_count_once(tmp_path: Path) -> None:
+    """Lockstep on simulated time: a slow controller start leaves four offers of sample 0 at
+    t = 0; it answers all four, the last one after sample 1 is out. Only the first answer is
+    sample 0's latency; the other three are duplicates, not deadline misses. A genuinely late
+    first answer still counts."""
+    dt = 100e-6
+
+    def frames(late_first_answer_of: int | None) -> list[can.Message]:
+        msgs = []
+
+        def offer(t: float, k: int, counter: int) -> None:
+            msgs.append(can.Message(timestamp=t, arbitration_id=P.encoder.frame_id,
+                                    data=P.encoder.pack(counter, k, 1.0, 2.0, 0),
+                                    is_extended_id=False))
+            msgs.append(can.Message(timestamp=t, arbitration_id=P.currents.frame_id,
+                                    data=P.currents.pack(counter, k % 16, 0.5, -0.25, -0.25),
+                                    is_extended_id=False))
+
+        def answer(t: float, k: int, counter: int) -> None:
+            msgs.append(can.Message(timestamp=t, arbitration_id=P.command.frame_id,
+                                    data=P.command.pack(counter, k, 1.0, 0.0, 0.0, 1),
+                                    is_extended_id=False))
+
+        for c in range(4):
+            offer(0.0, 0, c)
+        answer(dt / 2, 0, 0)
+        answer(dt / 2, 0, 1)
+        answer(dt / 2, 0, 2)
+        for k in range(1, 20):
+            offer(k * dt, k, (3 + k) % 15)
+            if k == 1:
+                answer(k * dt + dt / 2, 0, 3)  # the last queued offer's answer, one step on
+            late = 3 * dt if k == late_first_answer_of else 0.0
+            answer(k * dt + dt / 2 + late, k, (3 + k) % 15)
+        return sorted(msgs, key=lambda m: m.timestamp)
+
+    def run(msgs: list[can.Message]) -> dict:
+        path = _write(tmp_path / "x.blf", msgs)
+        return analyze(read_log(path), DB, 1_000_000, cycle_override_s=dt)
+
+    clean = run(frames(None))
+    assert clean["latency_us"]["count"] == 20
+    assert clean["latency_us"]["max"] == pytest.approx(50.0)
+    assert clean["duplicate_answers"] == 3 and clean["deadline_misses"] == 0
+    late = run(frames(7))
+    assert late["deadline_misses"] == 1 and late["duplicate_answers"] == 3
+
+
 def test_fail_on_thresholds_fail_a_log_with_misses(tmp_path: Path) -> None:
     path = _write(tmp_path / "x.blf", synthetic_frames())  # 4 of 200 commands late
     args = ["analyze", str(path), "--cycle-us", "1000", "--json"]

@@ -119,7 +119,7 @@ def analyze(fr: FrameArrays, db: Any, bitrate: float, data_bitrate: float | None
         res.update(duration_s=0.0, bus_load={"exact": None, "nominal": None,
                                              "worst_case": None},
                    messages={}, latency_us={"p50": None, "p99": None, "max": None},
-                   deadline_misses=0, unknown_ids={})
+                   deadline_misses=0, duplicate_answers=0, unknown_ids={})
         return res
     order = np.argsort(fr.t, kind="stable")
     t = fr.t[order]
@@ -285,6 +285,7 @@ def _latency_section(res: dict[str, Any], db: Any, t: np.ndarray, data: np.ndarr
     """Latency by sequence number, per axis and overall, and the deadline misses."""
     lat_all: list[np.ndarray] = []
     res["latency_by_axis"] = {}
+    res["duplicate_answers"] = 0
     for axis in range(AXIS_MASK + 1):
         enc = streams.get(("EncoderSample", axis))
         cur = streams.get(("PhaseCurrents", axis))
@@ -294,7 +295,8 @@ def _latency_section(res: dict[str, Any], db: Any, t: np.ndarray, data: np.ndarr
         cmd = streams.get(("VoltageCommand", axis))
         if enc is None or cur is None or cmd is None:
             continue
-        lat = _latency(t, data, enc, cur, cmd)
+        lat, duplicates = _latency(t, data, enc, cur, cmd)
+        res["duplicate_answers"] += duplicates
         if lat.size:
             lat_all.append(lat)
             res["latency_by_axis"][str(axis)] = _us(lat)
@@ -326,8 +328,9 @@ def _unwrap(seq: np.ndarray, modulo: int) -> np.ndarray:
 
 
 def _latency(t: np.ndarray, data: np.ndarray, enc: np.ndarray, cur: np.ndarray,
-             cmd: np.ndarray) -> np.ndarray:
-    """Each command's receive time minus the send time of the PhaseCurrents of its sample."""
+             cmd: np.ndarray) -> tuple[np.ndarray, int]:
+    """Each answered sample's first command receive time minus the send time of that sample's
+    PhaseCurrents before it, and how many further answers to already answered samples came."""
     enc_seq = ((data[enc, 1].astype(np.int64) >> 4) | (data[enc, 2].astype(np.int64) << 4))
     cur_low = (data[cur, 1].astype(np.int64) >> 4) & 0xF
     cmd_seq = ((data[cmd, 1].astype(np.int64) >> 4) | (data[cmd, 2].astype(np.int64) << 4))
@@ -337,7 +340,7 @@ def _latency(t: np.ndarray, data: np.ndarray, enc: np.ndarray, cur: np.ndarray,
     j = np.clip(j, 0, None)
     ok &= (enc_seq[j] & 0xF) == cur_low
     if not ok.any():
-        return np.zeros(0)
+        return np.zeros(0), 0
     cur_t = t[cur][ok]
     cur_u = _unwrap(enc_seq[j][ok], 4096)
     # for each command: the latest currents frame of the same sample sent before it
@@ -356,6 +359,10 @@ def _latency(t: np.ndarray, data: np.ndarray, enc: np.ndarray, cur: np.ndarray,
     # the last currents frame of that sample up to the command (re-sends at start-up)
     last = np.searchsorted(cur_u, target, side="right") - 1
     last = np.where(delta <= 0, np.minimum(last, k), last)
-    lat = t[cmd][match] - cur_t[last[match]]
+    # a sample's latency is that of its first answer; later answers to the same sample (to
+    # queued start-up offers or re-offers) are duplicates, not late answers
+    first = np.zeros(cmd.size, dtype=bool)
+    first[np.flatnonzero(match)[np.unique(target[match], return_index=True)[1]]] = True
+    lat = t[cmd][first] - cur_t[last[first]]
     # a pair stamped in the wrong order by two clocks counts as zero latency, not as missing
-    return np.maximum(lat, 0.0)
+    return np.maximum(lat, 0.0), int(match.sum() - first.sum())
