@@ -10,21 +10,29 @@ import numpy as np
 from drive_hil import motors
 from drive_hil.config import Scenario
 from drive_hil.references import SpeedReference
+from drive_hil.trace import Trace, as_source, envelope
 from drive_hil.units import RPM
 
 
-def write_plots(sc: Scenario, trace: dict[str, np.ndarray], out: Path,
+def write_plots(sc: Scenario, full: Trace, out: Path,
                 series: dict[str, Any] | None = None) -> list[Path]:
+    """speed.png, currents.png, voltages.png (and estimates.png): each drawn from a min/max
+    envelope of at most a few thousand points per line, which covers the same pixels as the
+    whole trace and keeps memory flat however long the run."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    kind = motors.get(sc.motor.kind)
+    companion = kind.speed_companion
+    names = ["omega_m", "t_e", "t_load", *kind.current_series, *kind.voltage_series,
+             *([companion[0]] if companion else [])]
+    src = as_source(full)
+    trace = envelope(src, [n for n in dict.fromkeys(names) if n in src.names])
     t = trace["t"]
     if t.size == 0:
         return []
-    kind = motors.get(sc.motor.kind)
-    companion = kind.speed_companion
     ref = SpeedReference(sc.reference)
     w_ref = np.array([ref.speed(float(ti)) for ti in t]) / RPM
     paths = []

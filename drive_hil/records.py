@@ -23,6 +23,7 @@ import can
 import numpy as np
 
 from drive_hil.errors import HilError
+from drive_hil.trace import write_npz
 
 FRAMES_SPOOL = "frames.spool"
 TRACE_SPOOL = "trace.spool"
@@ -151,17 +152,6 @@ def has_spools(out: Path) -> bool:
     return (out / FRAMES_SPOOL).exists() or (out / TRACE_SPOOL).exists()
 
 
-def read_trace_spool(path: Path) -> dict[str, np.ndarray]:
-    """The trace spool's columns (a partly written last row is dropped)."""
-    with open(path, "rb") as f:
-        names = f.readline().decode().strip().split(",")
-        raw = f.read()
-    n = len(names)
-    usable = len(raw) // (8 * n) * 8 * n
-    arr = np.frombuffer(raw[:usable], dtype="<f8").reshape(-1, n)
-    return {k: arr[:, i].copy() for i, k in enumerate(names)}
-
-
 def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
              chunk: int = 1 << 16) -> int:
     """Turn the spools of ``out`` into ``log_file`` and ``trace.npz`` and remove them; returns
@@ -172,13 +162,13 @@ def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
     fpath = out / FRAMES_SPOOL
     if fpath.exists():
         size = fpath.stat().st_size // FRAME_DTYPE.itemsize
-        spool = np.memmap(fpath, dtype=FRAME_DTYPE, mode="r", shape=(size,)) if size else None
         try:
-            with can.Logger(str(out / log_file)) as logger:
+            # read, not mapped: mapped pages would stay in this process's resident set
+            with open(fpath, "rb") as spool, can.Logger(str(out / log_file)) as logger:
                 carry = np.empty(0, dtype=FRAME_DTYPE)
                 for start in range(0, size, chunk):
-                    assert spool is not None
-                    block = np.concatenate([carry, np.array(spool[start:start + chunk])])
+                    got = np.fromfile(spool, dtype=FRAME_DTYPE, count=min(chunk, size - start))
+                    block = np.concatenate([carry, got])
                     block = block[np.argsort(block["ts"], kind="stable")]
                     last = start + chunk >= size
                     cut = len(block) if last else int(np.searchsorted(
@@ -193,14 +183,11 @@ def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
                 (out / log_file).unlink()
             raise RecordError(f"cannot write {out / log_file}: {exc.strerror or exc}; the "
                               f"partial log was removed, its frames stay in {fpath}") from exc
-        finally:
-            del spool
         fpath.unlink()
     tpath = out / TRACE_SPOOL
     if tpath.exists():
-        trace = read_trace_spool(tpath)
         try:
-            np.savez_compressed(out / TRACE_NPZ, **trace)  # type: ignore[arg-type]
+            write_npz(tpath, out / TRACE_NPZ)
         except OSError as exc:
             with contextlib.suppress(OSError):
                 (out / TRACE_NPZ).unlink()

@@ -14,59 +14,87 @@ from drive_hil import motors
 from drive_hil.config import Scenario
 from drive_hil.faults import fault_table
 from drive_hil.references import SpeedReference
+from drive_hil.trace import Trace, as_source, last
 from drive_hil.units import RPM
 
 
-def tracking(sc: Scenario, trace: dict[str, np.ndarray]) -> dict[str, Any]:
-    t = trace["t"]
-    if t.size == 0:
+def tracking(sc: Scenario, trace: Trace) -> dict[str, Any]:
+    """Speed error against the reference (rms, max, mean over the final window) and the mean
+    i_d error there, read chunk by chunk."""
+    src = as_source(trace)
+    t_end = last(src, "t")
+    if t_end is None:
         return {"speed_rms_error_rpm": None, "speed_final_error_rpm": None,
                 "i_d_final_error_a": None, "speed_max_error_rpm": None}
     ref = SpeedReference(sc.reference)
-    w_ref = np.array([ref.speed(float(ti)) for ti in t])
-    err_rpm = (trace["omega_m"] - w_ref) / RPM
-    final = t >= t[-1] - sc.criteria.final_window_s
+    has_i_d = "i_d" in src.names
+    sq = final_err = final_i_d = 0.0
+    worst = -np.inf
+    n = n_final = 0
+    for c in src.chunks(["t", "omega_m", *(["i_d"] if has_i_d else [])]):
+        t = c.core("t")
+        w_ref = np.array([ref.speed(float(ti)) for ti in t])
+        err_rpm = (c.core("omega_m") - w_ref) / RPM
+        final = t >= t_end - sc.criteria.final_window_s
+        sq += np.sum(err_rpm**2)
+        worst = max(worst, float(np.max(np.abs(err_rpm))))
+        final_err += np.sum(err_rpm[final])
+        n += t.size
+        n_final += int(final.sum())
+        if has_i_d:
+            final_i_d += np.sum(c.core("i_d")[final] - sc.reference.i_d_a)
     out: dict[str, Any] = {
-        "speed_rms_error_rpm": float(np.sqrt(np.mean(err_rpm**2))),
-        "speed_max_error_rpm": float(np.max(np.abs(err_rpm))),
-        "speed_final_error_rpm": float(abs(np.mean(err_rpm[final]))),
+        "speed_rms_error_rpm": float(np.sqrt(sq / n)),
+        "speed_max_error_rpm": worst,
+        "speed_final_error_rpm": float(abs(final_err / n_final)),
         "final_window_s": sc.criteria.final_window_s,
     }
-    if "i_d" in trace:
-        out["i_d_final_error_a"] = float(abs(np.mean(trace["i_d"][final] - sc.reference.i_d_a)))
+    if has_i_d:
+        out["i_d_final_error_a"] = float(abs(final_i_d / n_final))
     return out
 
 
-def torque_ripple(sc: Scenario, trace: dict[str, np.ndarray]) -> float | None:
+def torque_ripple(sc: Scenario, trace: Trace) -> float | None:
     """Torque ripple over the steady intervals: rms of T_e minus its moving mean (a centred
     window of ``criteria.ripple_window_s``), divided by the mean |T_e| there. Steady: the
-    speed command constant and not zero, from ``ripple_window_s`` after it became so."""
-    t = trace["t"]
-    if t.size < 10:
+    speed command constant and not zero, from ``ripple_window_s`` after it became so. Read
+    chunk by chunk, each with a halo of two windows, so that the windows see what they would
+    see on the whole trace."""
+    src = as_source(trace)
+    if src.size < 10:
+        return None
+    t01 = next(src.chunks(["t"], rows=2))
+    dt = float(t01.core("t")[1] - t01.core("t")[0])
+    win = max(3, round(sc.criteria.ripple_window_s / dt) | 1)
+    if 2 * win >= src.size:  # too short to have a steady interval of one window: no value
         return None
     ref = SpeedReference(sc.reference)
-    w_ref = np.array([ref(float(ti))[0] for ti in t])
-    dw = np.array([ref(float(ti))[1] for ti in t])
-    dt = float(t[1] - t[0])
-    win = max(3, round(sc.criteria.ripple_window_s / dt) | 1)
-    if 2 * win >= t.size:  # too short to have a steady interval of one window: no value
+    n_steady = 0
+    s_abs = s_sq = 0.0
+    for c in src.chunks(["t", "t_e"], halo=2 * win):
+        t, te = c.cols["t"], c.cols["t_e"]
+        w_ref = np.array([ref(float(ti))[0] for ti in t])
+        dw = np.array([ref(float(ti))[1] for ti in t])
+        mean = np.convolve(te, np.ones(win) / win, mode="same")
+        steady = (np.abs(dw) < 1e-9) & (np.abs(w_ref) > 1e-6)
+        # leave out the settling after each change and the window's own edges
+        settle = np.convolve(~steady, np.ones(2 * win), mode="same") > 0
+        steady &= ~settle
+        core = slice(c.left, c.left + c.hi - c.lo)
+        st, te_c, mean_c = steady[core], te[core], mean[core]
+        n_steady += int(st.sum())
+        s_abs += np.sum(np.abs(te_c[st]))
+        s_sq += np.sum((te_c[st] - mean_c[st]) ** 2)
+    if n_steady < win:
         return None
-    te = trace["t_e"]
-    mean = np.convolve(te, np.ones(win) / win, mode="same")
-    steady = (np.abs(dw) < 1e-9) & (np.abs(w_ref) > 1e-6)
-    # leave out the settling after each change and the window's own edges
-    settle = np.convolve(~steady, np.ones(2 * win), mode="same") > 0
-    steady &= ~settle
-    if steady.sum() < win:
-        return None
-    level = float(np.mean(np.abs(te[steady])))
+    level = float(s_abs / n_steady)
     if level <= 0:
         return None
-    return float(np.sqrt(np.mean((te[steady] - mean[steady]) ** 2)) / level)
+    return float(np.sqrt(s_sq / n_steady) / level)
 
 
 def estimates(sc: Scenario, series: dict[str, list[float]],
-              trace: dict[str, np.ndarray]) -> dict[str, Any]:
+              trace: Trace) -> dict[str, Any]:
     """report.json "estimates": the motor kind's comparison of published estimates to truth."""
     return motors.get(sc.motor.kind).estimates(sc, series, trace)
 
@@ -253,7 +281,7 @@ def frame_counts(emu: dict[str, Any], ctrl: dict[str, Any] | None
     return frames, e2e_all
 
 
-def run_criteria(sc: Scenario, emu: dict[str, Any], trace: dict[str, np.ndarray],
+def run_criteria(sc: Scenario, emu: dict[str, Any], trace: Trace,
                  track: dict[str, Any], est: dict[str, Any], lost: int,
                  miss_rate: float) -> list[dict[str, Any]]:
     """The scenario's pass criteria: the generic ones, then the motor kind's."""
@@ -302,7 +330,7 @@ def build_report(
     bus: str,
     emu: dict[str, Any],
     ctrl: dict[str, Any] | None,
-    trace: dict[str, np.ndarray],
+    trace: Trace,
     processes: dict[str, int | None],
     wall_time_s: float,
     problems: list[str],

@@ -24,6 +24,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -49,6 +50,7 @@ from drive_hil.records import (
     remove_outputs,
 )
 from drive_hil.signals import NODE, STOP_SIGNALS
+from drive_hil.trace import MemoryTrace, NpzTrace, TraceSource
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
 from drive_hil.wire.frames import heard
 from drive_hil.wire.protocol import Protocol
@@ -306,8 +308,12 @@ def _load_npz(path: Path) -> dict[str, np.ndarray]:
         return {}
 
 
-def _load_trace(out: Path) -> dict[str, np.ndarray]:
-    return _load_npz(out / TRACE_NPZ) or {"t": np.zeros(0)}
+def _load_trace(out: Path) -> TraceSource:
+    """trace.npz, read chunk by chunk (an empty trace where it is missing or unreadable)."""
+    try:
+        return NpzTrace(out / TRACE_NPZ)
+    except (OSError, ValueError, zipfile.BadZipFile, KeyError):
+        return MemoryTrace({"t": np.zeros(0)})
 
 
 # ----------------------------------------------------------------------------- drive-hil run
@@ -535,7 +541,7 @@ def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
     report = build_report(sc, str(spec), emu, ctrl, trace, pids, wall, problems)
     report["ended_by"] = ended_by or emu.get("exit_reason")
     report["log_file"] = str(out / sc.run.log_file)
-    if plots and trace["t"].size:
+    if plots and trace.size:
         from drive_hil.plots import write_plots
 
         report["plots"] = [str(p) for p in write_plots(sc, trace, out,

@@ -15,17 +15,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from drive_hil.config import Scenario
 from drive_hil.errors import ConfigError
+from drive_hil.trace import Trace
 
 if TYPE_CHECKING:  # the nodes' seams, for mypy only: the registry loads no node code
     from drive_hil.controller.stages import ControlStage
     from drive_hil.emulator.adapters import PlantAdapter
 
 Series = dict[str, list[float]]
-Trace = dict[str, np.ndarray]
 PlantFactory = Callable[[Scenario], "PlantAdapter"]
 StageFactory = Callable[[Scenario], "ControlStage"]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -11,6 +12,7 @@ from drive_hil.config import Scenario
 from drive_hil.models.pmsm import DRIFTABLE, PmsmParams
 from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace
+from drive_hil.trace import interp, last
 
 #: report name -> ControllerEstimates signal
 ESTIMATE_NAMES = {"R_s": "R_s_hat", "psi_m": "Psi_m_hat", "T_L": "T_L_hat"}
@@ -35,14 +37,14 @@ def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
     if not series or not any(enabled.values()):
         return out
     t_est = np.asarray(series["t"])
-    t_end = float(trace["t"][-1]) if trace["t"].size else 0.0
+    t_end = last(trace, "t") or 0.0
     for name, signal in ESTIMATE_NAMES.items():
         if not enabled[name]:
             continue
         values = np.asarray(series[signal])
         if name == "T_L":
-            truth_t = np.interp(t_est, trace["t"], trace["t_load"])
-            true = float(trace["t_load"][-1])
+            truth_t = interp(trace, t_est, "t_load")
+            true = last(trace, "t_load") or 0.0
         else:
             true = p.r_s if name == "R_s" else p.psi_m
             truth_t = np.full_like(values, true)
@@ -67,8 +69,10 @@ def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
     return out
 
 
-def estimates_plot(sc: Scenario, series: Series, trace: Trace, out: Path, plt: Any) -> Any:
-    """Seed 001 fig. 4: estimates of load torque, flux linkage and resistance against truth."""
+def estimates_plot(sc: Scenario, series: Series, trace: Mapping[str, np.ndarray], out: Path,
+                   plt: Any) -> Any:
+    """Seed 001 fig. 4: estimates of load torque, flux linkage and resistance against truth
+    (``trace``: the plots' envelope of the plant trace)."""
     p = sc.plant_params()
     te = np.asarray(series["t"])
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(8, 7))

@@ -50,7 +50,7 @@ def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
     return out
 
 
-def estimates_plot(sc: Scenario, series: Series, trace: Trace, out: Path, plt: Any) -> Any:
+def estimates_plot(sc: Scenario, series: Series, trace: Any, out: Path, plt: Any) -> Any:
     """The five physical estimates against the plant's fundamental, relative."""
     true = truth(sc)
     te = np.asarray(series["t"])
