@@ -334,7 +334,11 @@ def _scenario_command(args: argparse.Namespace, argv: list[str]) -> int:
         from drive_hil import junit
 
         junit.write(args.junit, [report])
-    if args.json:
+    if report.get("record_error"):  # a full disk: one line, whichever process met it
+        print(f"drive-hil: error: "
+              f"{runner.disk_line(report['record_error'], report['report_written'], out)}",
+              file=sys.stderr)
+    elif args.json:
         print(dumps(report))
     else:
         _print_summary(report, out, args.quiet)

@@ -89,6 +89,8 @@ class StreamRecorder:
         self.row_count = 0
         self.frames_path = out / FRAMES_SPOOL
         self.trace_path = out / TRACE_SPOOL
+        #: the first write error: after it, records are dropped (the spools keep what fit)
+        self.failed: RecordError | None = None
         try:
             self._ff = open(self.frames_path, "wb", buffering=0)  # noqa: SIM115 (kept open)
             self._tf = open(self.trace_path, "wb", buffering=0)  # noqa: SIM115
@@ -116,25 +118,47 @@ class StreamRecorder:
         if self._n_rows >= self.block:
             self._flush_rows()
 
+    def mark_failed(self, error: RecordError) -> None:
+        """A write of these spools failed elsewhere (the compiled engine's writer): drop
+        what is buffered from now on."""
+        self.failed = self.failed or error
+
+    def _fail(self, path: Path, exc: OSError) -> RecordError:
+        self.failed = self.failed or _io_error(path, exc)
+        self._frames.clear()
+        self._rows.clear()
+        self._n_frames = self._n_rows = 0
+        return self.failed
+
     def _flush_frames(self) -> None:
+        if self.failed is not None:
+            raise self.failed
         try:
             self._ff.write(self._frames)
         except OSError as exc:
-            raise _io_error(self.frames_path, exc) from exc
+            raise self._fail(self.frames_path, exc) from exc
         self.frame_count += self._n_frames
         self._frames.clear()
         self._n_frames = 0
 
     def _flush_rows(self) -> None:
+        if self.failed is not None:
+            raise self.failed
         try:
             self._tf.write(np.asarray(self._rows, dtype="<f8").tobytes())
         except OSError as exc:
-            raise _io_error(self.trace_path, exc) from exc
+            raise self._fail(self.trace_path, exc) from exc
         self.row_count += self._n_rows
         self._rows.clear()
         self._n_rows = 0
 
     def flush(self) -> None:
+        """Writes the blocks (raises RecordError); after a write error, drops them."""
+        if self.failed is not None:
+            self._frames.clear()
+            self._rows.clear()
+            self._n_frames = self._n_rows = 0
+            return
         if self._n_frames:
             self._flush_frames()
         if self._n_rows:
@@ -146,6 +170,35 @@ class StreamRecorder:
         finally:
             self._ff.close()
             self._tf.close()
+
+
+class Reserve:
+    """Room held on the output's disk for a process's last words: ``nbytes`` written at the
+    start (a disk already full fails here, before the run) and freed by :meth:`release`, just
+    before the results are written, so that a disk that fills during the run still takes
+    them."""
+
+    def __init__(self, out: Path, role: str, nbytes: int) -> None:
+        self.path = out / f".reserve-{role}"
+        try:
+            with open(self.path, "wb") as f:
+                f.write(bytes(nbytes))
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            raise _io_error(self.path.parent, exc) from exc
+
+    def release(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+    def __enter__(self) -> Reserve:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
 
 
 def has_spools(out: Path) -> bool:

@@ -308,6 +308,10 @@ def run_criteria(sc: Scenario, emu: dict[str, Any], trace: Trace,
     return criteria
 
 
+#: how an emulator run ends by the rig's own failure
+RIG_ENDINGS = ("rig_overrun", "record_error")
+
+
 def judged_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None,
                     run_problems: list[str], criteria: list[dict[str, Any]],
                     controller_expected: bool) -> tuple[list[str], list[str]]:
@@ -317,8 +321,9 @@ def judged_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | No
                 *second_senders(sc, emu, ctrl), *saturation_problems(emu),
                 *period_problems(sc, emu, ctrl)]
     not_judged: list[str] = []
-    if emu.get("exit_reason") == "rig_overrun":
-        # the rig could not keep its time step: what followed is not the controller's
+    if emu.get("exit_reason") in RIG_ENDINGS:
+        # the rig could not keep its time step, or its records: what followed is not the
+        # controller's
         not_judged = [p for p in problems if side_of(p) == CONTROLLER]
         problems = [p for p in problems if side_of(p) != CONTROLLER]
         not_judged += [f"criterion {c['name']}" for c in criteria if not c["passed"]]

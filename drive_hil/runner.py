@@ -23,6 +23,7 @@ import resource
 import signal
 import subprocess
 import sys
+import threading
 import time
 import zipfile
 from collections.abc import Iterator
@@ -44,13 +45,14 @@ from drive_hil.records import (
     TRACE_NPZ,
     TRACE_SPOOL,
     RecordError,
+    Reserve,
     StreamRecorder,
     finalize,
     has_spools,
     remove_outputs,
 )
 from drive_hil.signals import NODE, STOP_SIGNALS
-from drive_hil.trace import MemoryTrace, NpzTrace, TraceSource
+from drive_hil.trace import MemoryTrace, NpzTrace, SpoolTrace, TraceSource
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
 from drive_hil.wire.frames import heard
 from drive_hil.wire.protocol import Protocol
@@ -65,6 +67,43 @@ GRACE_S = 5.0
 OUTPUTS = (EMULATOR_JSON, CONTROLLER_JSON, REPORT_JSON, TRACE_NPZ, FRAMES_SPOOL, TRACE_SPOOL,
            ESTIMATES_NPZ,
            "speed.png", "currents.png", "voltages.png", "estimates.png")
+
+
+#: room each process holds on the output's disk for its results (a report.json of a long
+#: run with faults is about 20 kB; emulator.json about 3 kB, controller.json 2 kB)
+RESERVE_BYTES = {"run": 256 << 10, "emulator": 64 << 10, "controller": 16 << 10}
+#: how a node's or run's own line about an unwritable record begins
+DISK_LINE = "drive-hil: error: cannot write "
+STOPPED_LINES = (b"drive-hil emulator: stopped: ", b"drive-hil controller: stopped: ")
+
+
+def disk_line(error: str, report_written: bool, out: Path) -> str:
+    """The one line of a run whose records did not all fit: what failed, what was kept."""
+    kept = (f"report in {out / REPORT_JSON}" if report_written
+            else "no report.json: not one byte fits")
+    return f"{error} ({kept})"
+
+
+def _finalize_keeping(out: Path, log_file: str,
+                      problems: list[str]) -> tuple[int | None, str | None]:
+    """The log and trace.npz from the spools: the frames logged, and a record that cannot be
+    written (a full disk) as its line, the partial file removed and its spool kept."""
+    if not has_spools(out):
+        return None, None
+    try:
+        return finalize(out, log_file), None
+    except RecordError as exc:
+        problems.append(f"rig: {exc}")
+        return None, str(exc)
+
+
+def _write_report(out: Path, report: dict[str, Any]) -> bool:
+    """report.json; False when not even it fits (a full disk), which the caller says."""
+    try:
+        write_json(out / REPORT_JSON, clean(report))
+    except RecordError:
+        return False
+    return True
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
@@ -213,23 +252,39 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     applied = host_realtime.apply(sc, "emulator")
     link = _link(sc, spec, lan, "emulator")
     plant = motors.get(sc.motor.kind).make_plant(sc)
-    recorder = StreamRecorder(out, plant.trace_names)
-    try:
-        node = motors.emulator_node(sc, link, plant=plant, progress=progress,
-                                    recorder=recorder)
-        node.pending_signal = NODE.pending
-        with _node_loop():
-            result = node.run()
-    finally:
-        link.close()
-        recorder.close()
-    summary = result.summary()
-    series = summary.pop("estimates_series", {})
-    if series:  # columns in a file of their own: emulator.json stays small
+    with Reserve(out, "emulator", RESERVE_BYTES["emulator"]) as reserve:
+        recorder = StreamRecorder(out, plant.trace_names)
         try:
-            np.savez(out / ESTIMATES_NPZ, **series)
-        except OSError as exc:
-            raise RecordError(f"cannot write {out / ESTIMATES_NPZ}: {exc.strerror}") from exc
+            node = motors.emulator_node(sc, link, plant=plant, progress=progress,
+                                        recorder=recorder)
+            node.pending_signal = NODE.pending
+            with _node_loop():
+                result = node.run()
+        finally:
+            link.close()
+            recorder.close()
+        reserve.release()  # the results take the room held for them
+        summary = result.summary()
+        series = summary.pop("estimates_series", {})
+        if series:  # columns in a file of their own: emulator.json stays small
+            try:
+                np.savez(out / ESTIMATES_NPZ, **series)
+            except OSError as exc:
+                if result.record_error is None:
+                    raise RecordError(f"cannot write {out / ESTIMATES_NPZ}: "
+                                      f"{exc.strerror}") from exc
+                with contextlib.suppress(OSError):  # a full disk: the summary goes first
+                    (out / ESTIMATES_NPZ).unlink()
+                series = {}
+        return _emulator_results(sc, spec, out, standalone, result, summary, series, recorder,
+                                 applied)
+
+
+def _emulator_results(sc: Scenario, spec: BusSpec, out: Path, standalone: bool, result: Any,
+                      summary: dict[str, Any], series: dict[str, Any],
+                      recorder: StreamRecorder, applied: dict[str, Any]) -> int:
+    """emulator.json, and the exit status: under ``drive-hil run`` (which judges) 0 when the
+    run finished, 2 when a record could not be written, else 1; alone, its own report."""
     summary["log_file"] = sc.run.log_file
     summary["pid"] = os.getpid()
     summary["log_frames"] = recorder.frame_count
@@ -239,6 +294,8 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     summary["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 2)
     write_json(out / EMULATOR_JSON, clean(summary))
     if not standalone:
+        if result.record_error is not None:
+            return 2  # drive-hil run says it, once
         if result.exit_reason not in ("finished", "interrupted"):  # a node that gives up
             safe = result.safe_state
             why = safe.get("reason") if safe.get("entered") else None
@@ -246,11 +303,13 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
                   + (f" ({why})" if why else "") + f" on {spec}", file=sys.stderr)
         return 0 if result.exit_reason == "finished" else 1
     # run alone (a foreign controller on the bus): the emulator's own verdict and report
-    finalize(out, sc.run.log_file)
     from drive_hil.report import build_report
 
     problems = ([f"rig: interrupted by {signal.Signals(result.interrupted_by).name}"]
                 if result.interrupted_by is not None else [])
+    _, kept = _finalize_keeping(out, sc.run.log_file, problems)
+    if result.record_error is not None:
+        problems.insert(0, f"rig: {result.record_error}")
     trace = _load_trace(out)
     emu = json.loads(json.dumps(clean(summary), default=str))
     emu["estimates_series"] = series
@@ -260,8 +319,14 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
     report["log_file"] = str(out / sc.run.log_file)
     report["ended_by"] = result.exit_reason
     report["exit_status"] = exit_status(report, result.interrupted_by)
-    write_json(out / REPORT_JSON, clean(report))
-    print(verdict_line(report, out / REPORT_JSON))
+    disk = result.record_error or kept
+    if disk is not None:
+        report["exit_status"] = 2
+    written = _write_report(out, report)
+    if disk is not None:
+        print(f"drive-hil: error: {disk_line(disk, written, out)}", file=sys.stderr)
+    else:
+        print(verdict_line(report, out / REPORT_JSON))
     return int(report["exit_status"])
 
 
@@ -281,13 +346,14 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
     sc = dataclasses.replace(sc, faults=with_fault_roles(sc.faults, emulator_alone=False))
     applied = host_realtime.apply(sc, "controller")
     link = _link(sc, spec, lan, "controller")
-    try:
-        node = motors.controller_node(sc, link)
-        node.pending_signal = NODE.pending
-        with _node_loop():
-            result = node.run()
-    finally:
-        link.close()
+    with Reserve(out, "controller", RESERVE_BYTES["controller"]):
+        try:
+            node = motors.controller_node(sc, link)
+            node.pending_signal = NODE.pending
+            with _node_loop():
+                result = node.run()
+        finally:
+            link.close()
     summary = result.summary()
     summary["pid"] = os.getpid()
     summary["host_realtime"] = applied
@@ -309,10 +375,15 @@ def _load_npz(path: Path) -> dict[str, np.ndarray]:
 
 
 def _load_trace(out: Path) -> TraceSource:
-    """trace.npz, read chunk by chunk (an empty trace where it is missing or unreadable)."""
+    """trace.npz, read chunk by chunk; the row spool where trace.npz could not be written
+    (a full disk); an empty trace where neither is readable."""
     try:
         return NpzTrace(out / TRACE_NPZ)
     except (OSError, ValueError, zipfile.BadZipFile, KeyError):
+        pass
+    try:
+        return SpoolTrace(out / TRACE_SPOOL)
+    except (OSError, ValueError):
         return MemoryTrace({"t": np.zeros(0)})
 
 
@@ -409,9 +480,51 @@ class _Children:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.signum: int | None = None
         self.timed_out = False
+        #: the nodes' lines about a record they could not write: run says it once
+        self.held: list[str] = []
+        #: the nodes' lines on why they stopped: said after the run, unless a full disk was
+        #: the reason for everything
+        self.stopped: list[str] = []
+        self._readers: list[threading.Thread] = []
 
     def start(self, role: str, cmd: list[str], env: dict[str, str]) -> None:
-        self.procs[role] = subprocess.Popen(cmd, env=env, preexec_fn=_node_child)
+        proc = subprocess.Popen(cmd, env=env, preexec_fn=_node_child, stderr=subprocess.PIPE)
+        self.procs[role] = proc
+        reader = threading.Thread(target=self._forward, args=(proc,), daemon=True)
+        reader.start()
+        self._readers.append(reader)
+
+    def _forward(self, proc: subprocess.Popen[bytes]) -> None:
+        """A node's stderr to run's, as it comes (progress bars too), except its lines about a
+        full disk, which are held."""
+        assert proc.stderr is not None
+        fd, buf, prefix = proc.stderr.fileno(), b"", DISK_LINE.encode()
+        held = (prefix, *STOPPED_LINES)  # a part line that may become one of these waits
+        while chunk := os.read(fd, 4096):
+            buf += chunk
+            out = b""
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                if line.startswith(prefix):
+                    self.held.append(line.decode(errors="replace"))
+                elif line.startswith(STOPPED_LINES):
+                    self.stopped.append(line.decode(errors="replace"))
+                else:
+                    out += line + b"\n"
+            if buf and not any(buf.startswith(h) or h.startswith(buf) for h in held):
+                out, buf = out + buf, b""
+            if out:
+                with contextlib.suppress(OSError):
+                    sys.stderr.buffer.write(out)
+                    sys.stderr.buffer.flush()
+        if buf:
+            with contextlib.suppress(OSError):
+                sys.stderr.buffer.write(buf)
+        proc.stderr.close()
+
+    def join_readers(self) -> None:
+        for r in self._readers:
+            r.join(timeout=5.0)
 
     def signal_all(self, signum: int) -> None:
         for p in self.procs.values():
@@ -466,8 +579,9 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     # terminal's Ctrl-C reaches the whole group, at any moment) never loses the report
     old = {s: signal.signal(s, kids.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return _run_and_report(sc, spec, out, sets, lan, plots, progress, wall_timeout_s,
-                               kids, t0)
+        with Reserve(out, "run", RESERVE_BYTES["run"]) as reserve:
+            return _run_and_report(sc, spec, out, sets, lan, plots, progress, wall_timeout_s,
+                                   kids, t0, reserve)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -475,8 +589,9 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
 
 def _run_and_report(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: bool,
                     plots: bool, progress: bool, wall_timeout_s: float, kids: _Children,
-                    t0: float) -> dict[str, Any]:
+                    t0: float, reserve: Reserve) -> dict[str, Any]:
     codes = _run_nodes(kids, sc, spec, out, sets, lan, progress, t0 + wall_timeout_s)
+    reserve.release()  # the merge and the report take the room held for them
     # a signal from here on came after the run: it is remembered, the verdict stands
     signum = kids.signum
     wall = time.monotonic() - t0
@@ -494,9 +609,17 @@ def _run_and_report(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan
     # drive-hil run's own peak resident memory (its merging, report and plots), MiB
     report["run_peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                                        1)
-    report["exit_status"] = (2 if signum is None and 2 in codes.values()
+    disk = report.get("record_error") or next(iter(kids.held), None)
+    if disk is not None:  # one line for the whole run, whichever process hit the full disk
+        report["record_error"] = disk.removeprefix(DISK_LINE.removesuffix("cannot write "))
+    report["exit_status"] = (2 if signum is None and (2 in codes.values() or disk)
                              else exit_status(report, signum))
-    write_json(out / REPORT_JSON, clean(report))
+    if disk is None:
+        for line in kids.stopped:
+            print(line, file=sys.stderr)
+    report["report_written"] = _write_report(out, report)
+    if not report["report_written"] and disk is None:
+        raise RecordError(f"cannot write {out / REPORT_JSON}: No space left on device")
     return report
 
 
@@ -516,6 +639,7 @@ def _run_nodes(kids: _Children, sc: Scenario, spec: BusSpec, out: Path, sets: li
         kids.signal_all(signal.SIGKILL)  # nothing outlives run, whatever happened
         for proc in kids.procs.values():
             proc.wait()
+        kids.join_readers()
     return codes
 
 
@@ -526,7 +650,7 @@ def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
     minimal one when the emulator wrote nothing), the plots."""
     from drive_hil.report import build_report
 
-    log_frames = finalize(out, sc.run.log_file) if has_spools(out) else None
+    log_frames, disk = _finalize_keeping(out, sc.run.log_file, problems)
     emu = _read_json(out / EMULATOR_JSON)
     ctrl = _read_json(out / CONTROLLER_JSON)
     trace = _load_trace(out)
@@ -536,11 +660,20 @@ def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
                            else ""))
         return {"scenario": sc.name, "passed": False, "problems": problems,
                 "ended_by": ended_by or "emulator_failed", "processes": pids,
-                "log_frames": log_frames, "log_file": str(out / sc.run.log_file)}
+                "log_frames": log_frames, "log_file": str(out / sc.run.log_file),
+                "record_error": disk}
+    if emu.get("record_error"):  # it says why it exited 2
+        problems[:] = [f"rig: {emu['record_error']}",
+                       *(p for p in problems if p != _describe_exit("emulator", 2))]
+        disk = emu["record_error"]
     emu["estimates_series"] = _load_npz(out / ESTIMATES_NPZ)
     report = build_report(sc, str(spec), emu, ctrl, trace, pids, wall, problems)
     report["ended_by"] = ended_by or emu.get("exit_reason")
     report["log_file"] = str(out / sc.run.log_file)
+    report["log_frames"] = log_frames  # what the log holds (None: no log was written)
+    report["record_error"] = disk
+    if disk is not None:
+        return report  # no plots on a full disk: the report comes first
     if plots and trace.size:
         from drive_hil.plots import write_plots
 

@@ -149,6 +149,42 @@ class NpzTrace:
                     r.close()
 
 
+class SpoolTrace:
+    """The emulator's row spool read chunk by chunk: the report's trace where trace.npz could
+    not be written (a full disk keeps the spool). A partly written last row is left out."""
+
+    def __init__(self, path: str | Path, rows: int = CHUNK_ROWS) -> None:
+        self.path = Path(path)
+        self.rows = rows
+        with open(self.path, "rb") as f:
+            self._names = tuple(f.readline().decode().strip().split(","))
+            self._body = f.tell()
+        self._width = 8 * len(self._names)
+        self._size = (self.path.stat().st_size - self._body) // self._width
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self._names
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    def chunks(self, names: Sequence[str], rows: int | None = None,
+               halo: int = 0) -> Iterator[Chunk]:
+        rows = rows or self.rows
+        index = [self._names.index(n) for n in names]
+        with open(self.path, "rb") as f:
+            for lo in range(0, self._size, rows):
+                hi = min(lo + rows, self._size)
+                a, b = max(lo - halo, 0), min(hi + halo, self._size)
+                f.seek(self._body + a * self._width)
+                block = np.frombuffer(f.read((b - a) * self._width), dtype="<f8")
+                block = block.reshape(b - a, len(self._names))
+                yield Chunk(lo, hi, lo - a, {n: np.ascontiguousarray(block[:, i])
+                                             for n, i in zip(names, index, strict=True)})
+
+
 Trace = TraceSource | Mapping[str, np.ndarray]
 
 
@@ -262,5 +298,6 @@ def _write_member(zf: zipfile.ZipFile, name: str, part: Path, n: int) -> None:
             out.write(block)
 
 
-__all__ = ["CHUNK_ROWS", "Chunk", "MemoryTrace", "NpzTrace", "Trace", "TraceSource",
+__all__ = ["CHUNK_ROWS", "Chunk", "MemoryTrace", "NpzTrace", "SpoolTrace", "Trace",
+           "TraceSource",
            "as_source", "envelope", "interp", "last", "write_npz"]

@@ -146,19 +146,80 @@ def _mount_ns_available() -> bool:
 @pytest.mark.netns
 @needs_netns
 @pytest.mark.skipif(not _mount_ns_available(), reason="no private mount namespace (needs root)")
-def test_a_full_disk_gives_one_clear_line_per_process_and_exit_2(tmp_path: Path) -> None:
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    script = (f"mount -t tmpfs -o size=400k tmpfs {disk} && exec {sys.executable} -m "
-              f"drive_hil.cli run scenarios/pmsm_seed.toml --out {disk}/out --no-plots "
-              "--quiet --set run.duration_s=5")
-    r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True,
-                       timeout=300, cwd=ROOT)
+def _run_on_small_disks(tmp_path: Path, mounts: list[tuple[str, str]],
+                        *sets: str) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """drive-hil run pmsm_seed with its output (or a part of it) on small tmpfs disks, in a
+    private mount namespace; what it left there is copied to the returned folder."""
+    out, saved = tmp_path / "out", tmp_path / "saved"
+    mount = []
+    for sub, size in mounts:
+        (out / sub).mkdir(parents=True, exist_ok=True)
+        mount.append(f"mount -t tmpfs -o size={size} tmpfs {out / sub}")
+    set_args = " ".join(f"--set '{s}'" for s in sets)
+    script = (" && ".join(mount) + f" && {sys.executable} -m drive_hil.cli run "
+              f"scenarios/pmsm_seed.toml --out {out} --no-plots --quiet {set_args}; rc=$?; "
+              f"cp -r {out} {saved}; exit $rc")
+    r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True,
+                       text=True, timeout=300, cwd=ROOT)
+    return r, saved
+
+
+def _one_disk_line(r: subprocess.CompletedProcess[str], names: str,
+                   saved: Path) -> dict[str, Any]:
     assert r.returncode == 2, r.stdout + r.stderr
     assert "Traceback" not in r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert lines and all(ln.startswith("drive-hil: error: cannot write ") for ln in lines), lines
-    assert "No space left on device" in lines[0]
+    (line,) = r.stderr.strip().splitlines()  # one line for the whole run
+    assert line.startswith(f"drive-hil: error: cannot write {names}"), line
+    assert "No space left on device" in line and "report in " in line
+    assert line.endswith("out/report.json)"), line
+    report: dict[str, Any] = json.loads((saved / "report.json").read_text())
+    return report
+
+
+@pytest.mark.netns
+@needs_netns
+@pytest.mark.skipif(not _mount_ns_available(), reason="no private mount namespace (needs root)")
+def test_a_disk_that_fills_during_the_run_gives_one_line_a_report_and_exit_2(
+        tmp_path: Path) -> None:
+    r, out = _run_on_small_disks(tmp_path, [("", "400k")], "run.duration_s=5")
+    rep = _one_disk_line(r, str(tmp_path / "out"), out)
+    assert rep["exit_status"] == 2 and rep["failed_side"] == "rig"
+    assert rep["ended_by"] == "record_error"
+    assert rep["problems"][0].startswith(f"rig: cannot write {tmp_path / 'out'}")
+    assert not any(p.startswith("controller:") for p in rep["problems"])  # not its fault
+    emu = json.loads((out / "emulator.json").read_text())
+    assert 0 < emu["cycles"] < 50_000  # stopped early, its results kept
+    if (out / "frames.blf").exists():  # a log is whole: every frame the spool took
+        assert sum(1 for _ in can.BLFReader(str(out / "frames.blf"))) == rep["log_frames"] > 0
+    else:
+        assert rep["log_frames"] is None and (out / "frames.spool").exists()
+
+
+@pytest.mark.netns
+@needs_netns
+@pytest.mark.skipif(not _mount_ns_available(), reason="no private mount namespace (needs root)")
+def test_a_disk_that_fills_while_the_log_is_written_keeps_the_frames_and_the_verdict(
+        tmp_path: Path) -> None:
+    r, out = _run_on_small_disks(tmp_path, [("logs", "64k")], 'run.log_file="logs/frames.asc"')
+    rep = _one_disk_line(r, str(tmp_path / "out" / "logs" / "frames.asc"), out)
+    assert rep["exit_status"] == 2 and rep["failed_side"] == "rig"
+    assert rep["ended_by"] == "finished"
+    assert not (out / "logs" / "frames.asc").exists()  # no log that looks whole
+    assert (out / "frames.spool").stat().st_size > 0  # the frames stay
+    # the measured outcome still stands, from the trace spool
+    assert rep["tracking"]["speed_final_error_rpm"] < 1.0
+
+
+@pytest.mark.netns
+@needs_netns
+@pytest.mark.skipif(not _mount_ns_available(), reason="no private mount namespace (needs root)")
+def test_a_disk_full_before_the_run_is_one_line_before_any_node(tmp_path: Path) -> None:
+    r, out = _run_on_small_disks(tmp_path, [("", "8k")])
+    assert r.returncode == 2, r.stdout + r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith(f"drive-hil: error: cannot write {tmp_path / 'out'}")
+    assert "No space" in line
+    assert not (out / "emulator.json").exists()
 
 
 @pytest.mark.parametrize("streamed", [False, True])

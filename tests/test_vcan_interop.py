@@ -41,8 +41,9 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
         line_buffered = ["stdbuf", "-oL"] if shutil.which("stdbuf") else []
         # candump is a third party outside the loop: in an emulated VM the compiled lockstep
         # loop outpaces its line-by-line writing, so it gets a receive buffer that holds the
-        # whole run, and the loop a blocking receive that leaves it the CPU
-        dump = subprocess.Popen([*line_buffered, "candump", "-L", "-r", str(16 << 20), "vcan0"],
+        # whole run (15000 frames of about 1 kB of socket memory each, with room for a loaded
+        # host), and the loop a blocking receive that leaves it the CPU
+        dump = subprocess.Popen([*line_buffered, "candump", "-L", "-r", str(64 << 20), "vcan0"],
                                 stdout=logf)
         emu = subprocess.Popen(
             [sys.executable, "-m", "drive_hil.cli", "emulator", "scenarios/pmsm_seed.toml", "--bus",
@@ -94,10 +95,10 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root")
 def test_drive_hil_vcan_up_and_down() -> None:
     up = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vcan", "up", "--name", "vcan7"],
-                        capture_output=True, text=True, timeout=60)
+                        capture_output=True, text=True, timeout=300)  # Python in an emulated VM
     assert up.returncode == 0, up.stderr
     assert socketcan_up("vcan7")
     down = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vcan", "down", "--name",
                            "vcan7"],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=300)
     assert down.returncode == 0 and not Path("/sys/class/net/vcan7").exists()

@@ -38,7 +38,7 @@ from drive_hil.emulator.adapters import PlantAdapter
 from drive_hil.emulator.load import LoadProfile
 from drive_hil.errors import Interrupted
 from drive_hil.faults import FaultReactions, PlantFaults, WireFaults
-from drive_hil.records import MemoryRecorder, StreamRecorder
+from drive_hil.records import MemoryRecorder, RecordError, StreamRecorder
 from drive_hil.timing import (
     Clock,
     CycleMonitor,
@@ -132,10 +132,13 @@ class EmulatorResult:
     engine: dict[str, str] = field(default_factory=dict)
     overrun: dict[str, Any] = field(default_factory=dict)
     floor: dict[str, Any] = field(default_factory=dict)
+    #: the record that could not be written (a full disk), when that ended the run
+    record_error: str | None = None
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "exit_reason": self.exit_reason,
+            "record_error": self.record_error,
             "mode": self.mode,
             "cycles": self.cycles,
             "sim_time_s": round(self.sim_time_s, 9),
@@ -213,6 +216,7 @@ class EmulatorNode:
         self.period_ns = round(self.dt * 1e9)
         self.heard_ns = 0
         self.interrupted_by: int | None = None
+        self.record_error: str | None = None
         self.substeps = scenario.plant.substeps
         self.v_dc = scenario.plant.v_dc
         self.i_max = scenario.plant.max_current_a
@@ -591,6 +595,24 @@ class EmulatorNode:
             return self._run(x)
         except Interrupted as stop:
             return self._interrupted(stop.signum)
+        except RecordError as exc:
+            return self._record_failed(exc)
+
+    def _record_failed(self, exc: RecordError) -> EmulatorResult:
+        """A record could not be written (a full disk): the rig's failure, not the
+        controller's. Outputs off, the controller told, the records up to then kept."""
+        self.record_error = str(exc)
+        mark_failed = getattr(self.rec, "mark_failed", None)
+        if mark_failed is not None:  # the spools take nothing more
+            mark_failed(exc)
+        if self.state is not self.S.SAFE_STATE:
+            self.state, self.fault = self.S.SAFE_STATE, self.F.NONE
+        self.events.append({"at_s": round(self.cycle * self.dt, 9), "event": "record_error",
+                            "reason": self.record_error})
+        with contextlib.suppress(OSError, Interrupted):
+            for _ in range(3):
+                self._send_status(self.cycle * self.dt)
+        return self._result("record_error", self.rec.rows_recorded())
 
     def _interrupted(self, signum: int) -> EmulatorResult:
         """SIGINT or SIGTERM: outputs off, the controller told, the records kept."""
@@ -736,6 +758,7 @@ class EmulatorNode:
             engine=(self.engine.summary() | {"sched": self.sched}
                     if self.engine is not None else {}),
             overrun=self._overrun_summary(n_done), floor=self.floor,
+            record_error=self.record_error,
         )
 
     def _overrun_summary(self, n_done: int) -> dict[str, Any]:
