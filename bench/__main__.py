@@ -228,6 +228,59 @@ def lockstep(spec: str, duration_s: float, extra: list[str] | None = None) -> di
             / cycles, "peak_rss_mib": emu.get("peak_rss_mib")}
 
 
+def spawn_to_first_frame(spec: str) -> dict[str, float]:
+    """Seconds from spawning a node process to its first frame on the bus: the emulator's
+    (its INIT status and offers of sample 0), then, with the emulator offering, the
+    controller's first VoltageCommand. Start-up is what every test, sweep run and CI job
+    pays twice per run."""
+    import can
+
+    from drive_hil.wire.bus import parse_spec
+    from drive_hil.wire.protocol import Protocol
+
+    bus_spec = parse_spec(spec)
+    command_id = Protocol(0).command.frame_id
+    listener = can.Bus(interface="udp_multicast", channel=bus_spec.channel)
+
+    def first(ids: Callable[[int], bool], deadline: float) -> float | None:
+        while time.perf_counter() < deadline:
+            m = listener.recv(timeout=0.05)
+            if m is not None and ids(m.arbitration_id):
+                return time.perf_counter()
+        return None
+
+    def node(role: str, out: str) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            [sys.executable, "-P", "-m", "drive_hil.cli", role, "scenarios/pmsm_seed.toml",
+             "--bus", spec, "--out", out, "--set", "run.duration_s=0.05"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            emu = node("emulator", d)
+            t_emu = first(lambda i: i != command_id, t0 + 30)
+            t1 = time.perf_counter()
+            ctrl = node("controller", d)
+            t_ctrl = first(lambda i: i == command_id, t1 + 30)
+            for proc in (emu, ctrl):
+                try:
+                    proc.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    finally:
+        listener.shutdown()
+    return {"emulator_s": (t_emu - t0) if t_emu else float("nan"),
+            "controller_s": (t_ctrl - t1) if t_ctrl else float("nan")}
+
+
+def startup_section(reps: int) -> dict[str, Any]:
+    runs = [spawn_to_first_frame(GROUP) for _ in range(reps)]
+    return {"startup": {role: stats([r[f"{role}_s"] for r in runs])
+                        for role in ("emulator", "controller")}}
+
+
 def axes_run(spec: str, n_axes: int, duration_s: float,
              extra: list[str] | None = None) -> dict[str, float]:
     """n_axes emulator/controller pairs on one bus, each pair on its own node id."""
@@ -383,6 +436,8 @@ def run_all(quick: bool, loaded: bool = False, realtime_only: bool = False) -> d
         "1s": lockstep(GROUP, 1.0)["peak_rss_mib"],
         "60s": lockstep(GROUP, long_s, [f"run.busy_poll_us={BUSY_POLL_US}"])["peak_rss_mib"],
         "long_run_s": long_s}
+
+    res.update(startup_section(reps))
 
     res["axes"] = {}
     for n in (1, 2, 4, 8):
@@ -593,6 +648,8 @@ def tables(res: dict[str, Any]) -> str:
     lines += realtime_table(res, "")
     if res.get("loaded"):
         lines += realtime_table(res["loaded"], f" beside {res['loaded']['burners']} CPU burners")
+    if res.get("startup"):
+        lines += ["", startup_table(res)]
     ad = res.get("analyze_detail")
     if ad:
         lines += [
@@ -606,6 +663,16 @@ def tables(res: dict[str, Any]) -> str:
             f"**{res['analyze_frames_per_s'] / res['reader_frames_per_s']:.2f}** |",
         ]
     return "\n".join(lines) + "\n"
+
+
+def startup_table(res: dict[str, Any]) -> str:
+    st = res["startup"]
+    return "\n".join([
+        "| spawn to first frame on the bus | median s | min | max |",
+        "|---|---|---|---|",
+        *(f"| {role} | {_fmt(st[role]['median'])} | {_fmt(st[role]['min'])} | "
+          f"{_fmt(st[role]['max'])} |" for role in ("emulator", "controller")),
+    ])
 
 
 def realtime_table(res: dict[str, Any], title: str) -> list[str]:
@@ -666,6 +733,8 @@ def main() -> int:
                     help="also section 3 beside two CPU burners (python -c 'while 1: pass')")
     ap.add_argument("--realtime-only", action="store_true",
                     help="only section 3 (with --loaded: both tables)")
+    ap.add_argument("--startup-only", action="store_true",
+                    help="only the time from spawning each node to its first frame")
     args = ap.parse_args()
     from drive_hil.errors import BusSpecError, LeakRefused
     from drive_hil.wire.bus import check_multicast_confined, parse_spec
@@ -697,6 +766,10 @@ def main() -> int:
         RESULTS.mkdir(parents=True, exist_ok=True)
         (RESULTS / f"axes_{axes_spec.interface}.json").write_text(json.dumps(res, indent=2) + "\n")
         print(axes_table(res))
+        return 0
+    if args.startup_only:
+        res = {"machine": machine(), **startup_section(5)}
+        print(startup_table(res))
         return 0
     res = run_all(args.quick, loaded=args.loaded, realtime_only=args.realtime_only)
     RESULTS.mkdir(parents=True, exist_ok=True)
