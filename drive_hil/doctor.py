@@ -60,23 +60,7 @@ def measure(rates: tuple[int, ...] = DEFAULT_RATES, seconds: float = 1.0,
     scheds = (False, True) if fifo else (False,)
     for rate in rates:
         for on in scheds:
-            sched = f"fifo {priority}" if on else "other"
-            if c is not None:
-                n = max(1, round(rate * seconds))
-                late, worst, _ = c.timer_floor(float(rate), n, on)
-                floors.append({"rate_hz": rate, "kind": "timer", "loop": "compiled",
-                               "sched": sched, "ticks": n, "late": late, "late_rate": late / n,
-                               "worst_late_us": round(worst * 1e-3, 1)})
-                if io:
-                    late, worst, answers, _ = c.io_floor(IO_GROUP, IO_PORT, float(rate), n, on)
-                    floors.append({"rate_hz": rate, "kind": "io", "loop": "compiled",
-                                   "sched": sched, "ticks": n, "late": late,
-                                   "late_rate": late / n, "answers": answers,
-                                   "worst_late_us": round(worst * 1e-3, 1)})
-            py = _python_floor(float(rate), seconds, on, priority)
-            floors.append({"rate_hz": rate, "kind": "timer", "loop": "python", "sched": sched,
-                           **{k: py[k] for k in ("ticks", "late", "late_rate",
-                                                 "worst_late_us")}})
+            floors += _floors_at(c, rate, seconds, on, priority, io)
     used_loop = "compiled" if built else "python"
     used_sched = f"fifo {priority}" if fifo else "other"
     limit = run.max_overrun_rate
@@ -97,6 +81,29 @@ def measure(rates: tuple[int, ...] = DEFAULT_RATES, seconds: float = 1.0,
         "max_rate_held_hz": max(held) if held else None,
         "io_measured": bool(io and c is not None),
     }
+
+
+def _floors_at(c: Any, rate: int, seconds: float, on: bool, priority: int,
+               io: bool) -> list[dict[str, Any]]:
+    """One rate and scheduler: the compiled timer and I/O floors (where built) and the Python
+    timer floor."""
+    sched = f"fifo {priority}" if on else "other"
+    floors: list[dict[str, Any]] = []
+    if c is not None:
+        n = max(1, round(rate * seconds))
+        late, worst, _ = c.timer_floor(float(rate), n, on)
+        floors.append({"rate_hz": rate, "kind": "timer", "loop": "compiled", "sched": sched,
+                       "ticks": n, "late": late, "late_rate": late / n,
+                       "worst_late_us": round(worst * 1e-3, 1)})
+        if io:
+            late, worst, answers, _ = c.io_floor(IO_GROUP, IO_PORT, float(rate), n, on)
+            floors.append({"rate_hz": rate, "kind": "io", "loop": "compiled", "sched": sched,
+                           "ticks": n, "late": late, "late_rate": late / n, "answers": answers,
+                           "worst_late_us": round(worst * 1e-3, 1)})
+    py = _python_floor(float(rate), seconds, on, priority)
+    floors.append({"rate_hz": rate, "kind": "timer", "loop": "python", "sched": sched,
+                   **{k: py[k] for k in ("ticks", "late", "late_rate", "worst_late_us")}})
+    return floors
 
 
 def as_text(res: dict[str, Any]) -> str:

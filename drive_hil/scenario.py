@@ -16,6 +16,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -52,25 +53,24 @@ def _convert(value: Any, typ: Any, path: str) -> Any:
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a table, got {value!r}")
         return _build(typ, value, path)
-    if typ is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{path}: expected a number, got {value!r}")
-        return float(value)
-    if typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{path}: expected an integer, got {value!r}")
-        return value
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path}: expected true or false, got {value!r}")
-        return value
     if typ is Any:
         return value
-    if typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{path}: expected a string, got {value!r}")
-        return value
-    raise ConfigError(f"{path}: unsupported type {_type_name(typ)}")  # pragma: no cover
+    if typ not in _SCALARS:
+        raise ConfigError(f"{path}: unsupported type {_type_name(typ)}")  # pragma: no cover
+    accepts, expected, make = _SCALARS[typ]
+    if not accepts(value):
+        raise ConfigError(f"{path}: expected {expected}, got {value!r}")
+    return make(value)
+
+
+#: a TOML scalar type -> (accepts the value, what was expected, the value as that type);
+#: booleans are not numbers here, though Python counts them as ints
+_SCALARS: dict[Any, tuple[Callable[[Any], bool], str, Callable[[Any], Any]]] = {
+    float: (lambda v: isinstance(v, int | float) and not isinstance(v, bool), "a number", float),
+    int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer", int),
+    bool: (lambda v: isinstance(v, bool), "true or false", bool),
+    str: (lambda v: isinstance(v, str), "a string", str),
+}
 
 
 def _check(value: Any, meta: Any, path: str) -> None:

@@ -126,7 +126,10 @@ class PythonEngine:
     def __init__(self, node: EmulatorNode) -> None:
         self.node = node
 
-    def run(self, x: tuple[float, ...], first: tuple[float, ...], first_sent_ns: int) -> int:
+    def run(self, x: tuple[float, ...], first: tuple[float, ...],  # noqa: C901
+            first_sent_ns: int) -> int:
+        # complexity 37 (radon), allowed: the tick loop is one function so that its state
+        # stays in fast locals (a call per branch would cost the real-time budget)
         node = self.node
         sc, clock, dt, link = node.sc, node.clock, node.dt, node.link
         modulo, delta, i_seq = node.proto.seq_modulo, node.proto.seq_delta, node.i_answers
