@@ -37,12 +37,34 @@ _PROCESS_MODULES = {"test_cluster", "test_cli_library", "test_external", "test_f
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """``-m quick`` (under two minutes): every test that starts no node processes, no
-    namespace, no cluster, no wheel build and no VM."""
+    namespace, no cluster, no wheel build and no VM. The VM's socketcan suite starts now,
+    in the background, and its test goes last (tests/vm_suite.py)."""
     slow = {"netns", "slow", "vcan"}
     for item in items:
         module = item.nodeid.split("::")[0].rsplit("/", 1)[-1].removesuffix(".py")
         if not slow & {m.name for m in item.iter_markers()} and module not in _PROCESS_MODULES:
             item.add_marker(pytest.mark.quick)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_finish(session: pytest.Session) -> None:
+    from . import vm_suite
+
+    vm = [i for i in session.items if i.name == "test_socketcan_suite_in_vm"]
+    worker = hasattr(session.config, "workerinput")  # under xdist the test starts its own
+    if not vm or worker or vm_suite.not_needed() is not None or session.config.option.collectonly:
+        return
+    session.items.remove(vm[0])
+    session.items.append(vm[0])
+    session.config.stash[vm_suite.JOB] = vm_suite.start()
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    from . import vm_suite
+
+    job = config.stash.get(vm_suite.JOB, None)
+    if job is not None:  # a session cut short leaves no VM behind
+        job.stop()
 
 
 @pytest.fixture(scope="session")

@@ -1,60 +1,39 @@
 """The socketcan path on real vcan0, inside a VM (drive-hil vm), where the host has no CAN.
 
 On a Linux box with vcan0 up, tests/transport runs natively with --bus socketcan:vcan0; here
-one VM boot runs the transport contract and the two-process seed scenario over ``--bus auto``
-(which must pick socketcan:vcan0 there). Skipped, with the reason, where the VM's pieces are
-missing; .ci/run installs them.
+one VM boot runs the transport contract, the interop tests, the two-process seed scenario
+over ``--bus auto`` (which must pick socketcan:vcan0 there) and the CAN FD contract. It boots
+at collection and runs beside the host's tests (tests/vm_suite.py). Skipped, with the reason,
+where the VM's pieces are missing; .ci/run installs them.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from drive_hil.host.vm import VmUnavailable, find_kernel, find_tools
-from drive_hil.wire.bus import socketcan_up
+from . import vm_suite
 
 ROOT = Path(__file__).resolve().parent.parent
 
 pytestmark = pytest.mark.vcan
 
 
-def _vm_missing() -> str | None:
-    try:
-        find_tools()
-        find_kernel()
-    except VmUnavailable as exc:
-        return str(exc)
-    return None
-
-
-@pytest.mark.skipif(socketcan_up("vcan0"), reason="vcan0 is up here: run tests/transport "
-                    "with --bus socketcan:vcan0 natively")
-@pytest.mark.skipif(_vm_missing() is not None, reason=f"no VM: {_vm_missing()}")
-@pytest.mark.timeout(1500)
-def test_socketcan_suite_in_vm(tmp_path: Path) -> None:
-    out = tmp_path / "vmrun"
-    out_fd = tmp_path / "vmrun_fd"
-    script = (
-        f"{sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
-        f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {tmp_path / 'pt'} && "
-        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed.toml --bus auto --no-plots "
-        f"--out {out} && "
-        # the CAN FD wire contract on real vcan (MTU 72)
-        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed_fd.toml "
-        f"--bus socketcan:vcan0 --no-plots --set run.duration_s=0.3 --out {out_fd}"
-    )
-    env = {**os.environ}
-    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vm", "--rwdir", str(tmp_path),
-                        "--timeout", "1400", "--", "sh", "-c", script],
-                       capture_output=True, text=True, timeout=1500, cwd=ROOT, env=env)
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-3000:]
-    assert " passed" in r.stdout and "failed" not in r.stdout and "skipped" not in r.stdout
+@pytest.mark.skipif(vm_suite.not_needed() is not None, reason=str(vm_suite.not_needed()))
+@pytest.mark.timeout(vm_suite.TIMEOUT_S + 100)
+def test_socketcan_suite_in_vm(request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    # started at collection (tests/conftest.py) so that it runs beside the host's tests;
+    # started here when this test runs alone
+    job = request.config.stash.get(vm_suite.JOB, None) or vm_suite.start(tmp_path)
+    code, stdout, stderr = job.wait(timeout=vm_suite.TIMEOUT_S + 60)
+    assert code == 0, stdout[-4000:] + stderr[-3000:]
+    assert " passed" in stdout and "failed" not in stdout and "skipped" not in stdout
+    # the command was longer than a kernel command line, and reached the guest whole
+    assert stdout.strip().splitlines()[-1].strip() == str(len(vm_suite.LONG_WORD))
+    out, out_fd = job.out, job.out_fd
     rep = json.loads((out / "report.json").read_text())
     assert rep["bus"] == "socketcan:vcan0"
     assert rep["passed"] is True and rep["frames"]["lost"] == 0
@@ -84,16 +63,3 @@ def test_a_vm_that_does_not_boot_is_stopped_with_everything_below_it(tmp_path: P
     done = _run_vm(["sh", "-c", f"touch {booted}; exit 3"], dict(os.environ), str(booted),
                    time.monotonic() + 60, boot_timeout_s=5.0)
     assert done == 3
-
-
-@pytest.mark.skipif(_vm_missing() is not None, reason=f"no VM: {_vm_missing()}")
-@pytest.mark.timeout(600)
-def test_a_long_command_reaches_the_guest_whole() -> None:
-    """virtme passes its command on the kernel command line, which x86 cuts at 2048 bytes: a
-    long one used to hang the guest. drive-hil vm hands it over in a file."""
-    word = "x" * 3000
-    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vm", "--timeout", "500", "--",
-                        "sh", "-c", f"printf %s {word} | wc -c"],
-                       capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert r.stdout.strip().splitlines()[-1].strip() == "3000"

@@ -1,0 +1,102 @@
+"""The socketcan suite in one VM boot, started in the background at collection.
+
+The VM emulates its CPU (TCG) and spends most of its time in Python start-up; the rest of the
+suite runs on the host meanwhile, and tests/test_vm_socketcan.py waits for the VM's verdict
+at the end. The host's tests are load-proof (they judge against the rig's own overruns), and
+the VM's are functional, so the two may share the machine.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from drive_hil.host.vm import VmUnavailable, find_kernel, find_tools
+from drive_hil.wire.bus import socketcan_up
+
+ROOT = Path(__file__).resolve().parent.parent
+TIMEOUT_S = 1400
+#: makes the guest's command longer than a kernel command line can carry
+LONG_WORD = "x" * 3000
+
+
+def vm_missing() -> str | None:
+    try:
+        find_tools()
+        find_kernel()
+    except VmUnavailable as exc:
+        return str(exc)
+    return None
+
+
+def not_needed() -> str | None:
+    """Why the VM suite does not run here, or None."""
+    if socketcan_up("vcan0"):
+        return "vcan0 is up here: run tests/transport with --bus socketcan:vcan0 natively"
+    missing = vm_missing()
+    return f"no VM: {missing}" if missing else None
+
+
+@dataclass
+class VmJob:
+    proc: subprocess.Popen[bytes]
+    dir: Path
+
+    @property
+    def out(self) -> Path:
+        return self.dir / "vmrun"
+
+    @property
+    def out_fd(self) -> Path:
+        return self.dir / "vmrun_fd"
+
+    def wait(self, timeout: float) -> tuple[int, str, str]:
+        try:
+            code = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.stop()
+            raise
+        return (code, (self.dir / "stdout").read_text(errors="replace"),
+                (self.dir / "stderr").read_text(errors="replace"))
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+
+def start(base: Path | None = None) -> VmJob:
+    """Boot the VM and run, inside it: the transport contract and the interop tests on
+    vcan0, the seed scenario over ``--bus auto`` and the CAN FD contract."""
+    d = Path(tempfile.mkdtemp(prefix="drive-hil-vm-suite-", dir=base))
+    out, out_fd = d / "vmrun", d / "vmrun_fd"
+    script = (
+        f"{sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
+        f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {d / 'pt'} && "
+        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed.toml --bus auto --no-plots "
+        f"--out {out} && "
+        # the CAN FD wire contract on real vcan (MTU 72)
+        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed_fd.toml "
+        f"--bus socketcan:vcan0 --no-plots --set run.duration_s=0.3 --out {out_fd} && "
+        # virtme passes its command on the kernel command line, which x86 cuts at 2048 bytes
+        # (a long one used to hang the guest): drive-hil vm hands it over in a file
+        f"printf %s {LONG_WORD} | wc -c"
+    )
+    with open(d / "stdout", "wb") as so, open(d / "stderr", "wb") as se:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "drive_hil.cli", "vm", "--rwdir", str(d), "--timeout",
+             str(TIMEOUT_S), "--", "sh", "-c", script],
+            stdout=so, stderr=se, cwd=ROOT, start_new_session=True)
+    return VmJob(proc, d)
+
+
+JOB = pytest.StashKey[VmJob]()
