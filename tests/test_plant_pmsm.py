@@ -138,3 +138,23 @@ def test_fast_stepper_equals_reference_rk4(x, u, substeps: int) -> None:  # type
     ref = pmsm.step(x, u, P, 1e-4, substeps)
     for a, b in zip(fast, ref, strict=True):
         assert a == pytest.approx(b, rel=1e-12, abs=1e-9)
+
+
+@given(st.tuples(finite, finite, st.floats(-500, 500), angle),
+       st.tuples(st.floats(-300, 300), st.floats(-300, 300), st.floats(-20, 20)),
+       st.integers(1, 4))
+def test_the_generic_rk4_stepper_is_the_pmsms_rk4(x, u, substeps: int) -> None:  # type: ignore[no-untyped-def]
+    """rk4_stepper, what a new kind uses, against the PMSM's own RK4 over derivatives."""
+    from drive_hil.emulator.plant.rk4 import rk4_stepper
+
+    generic = rk4_stepper(pmsm.derivatives, P, 1e-4, substeps)(x, u)
+    ref = pmsm.step(x, u, P, 1e-4, substeps)
+    for a, b in zip(generic, ref, strict=True):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-9)
+
+
+def test_the_generic_rk4_stepper_refuses_a_bad_step() -> None:
+    from drive_hil.emulator.plant.rk4 import rk4_stepper
+
+    with pytest.raises(ValueError, match="substep"):
+        rk4_stepper(pmsm.derivatives, P, 1e-4, 0)
