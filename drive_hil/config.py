@@ -28,19 +28,19 @@ __all__ = [
 ]
 
 
-def _choice(*values: str) -> dict[str, Any]:
+def choice(*values: str) -> dict[str, Any]:
     return {"choices": values}
 
 
-def _pos() -> dict[str, Any]:
+def positive() -> dict[str, Any]:
     return {"min": 0.0, "exclusive": True}
 
 
-def _nonneg() -> dict[str, Any]:
+def nonneg() -> dict[str, Any]:
     return {"min": 0.0}
 
 
-def _limit(**meta: Any) -> dict[str, Any]:
+def limit(**meta: Any) -> dict[str, Any]:
     """A pass limit: inf (the default where given) means no criterion."""
     return {"min": 0.0, "unbounded": True, **meta}
 
@@ -64,21 +64,21 @@ LOCKSTEP_BUSY_POLL_S = 50e-6
 
 @dataclass(frozen=True)
 class RunConfig:
-    mode: str = field(default="lockstep", metadata=_choice("lockstep", "realtime"))
-    control_period_s: float = field(default=1e-4, metadata=_pos())
-    duration_s: float = field(default=0.5, metadata=_pos())
+    mode: str = field(default="lockstep", metadata=choice("lockstep", "realtime"))
+    control_period_s: float = field(default=1e-4, metadata=positive())
+    duration_s: float = field(default=0.5, metadata=positive())
     axis: int = field(default=0, metadata={"min": 0, "max": 7})
     #: lockstep: a sample whose answer has not come this long after it was offered is offered
     #: again (a slow or stopped controller only costs wall time; see peer_timeout_s)
-    command_timeout_s: float = field(default=0.02, metadata=_pos() | {"max": 60.0})
+    command_timeout_s: float = field(default=0.02, metadata=positive() | {"max": 60.0})
     #: consecutive periods without a valid command before the latched safe state
     watchdog_periods: int = field(default=20, metadata={"min": 1, "max": 2000})
     #: longest wait for the first command (the controller may start after the emulator)
-    startup_timeout_s: float = field(default=15.0, metadata=_pos() | {"max": 86400.0})
+    startup_timeout_s: float = field(default=15.0, metadata=positive() | {"max": 86400.0})
     #: longest total silence of the peer before a node gives up (the controller ends; the
     #: emulator in lockstep latches PEER_LOST)
-    peer_timeout_s: float = field(default=3.0, metadata=_pos() | {"max": 86400.0})
-    status_period_s: float = field(default=0.01, metadata=_pos())
+    peer_timeout_s: float = field(default=3.0, metadata=positive() | {"max": 86400.0})
+    status_period_s: float = field(default=0.01, metadata=positive())
     #: real time: the share of control periods the rig may fail to serve on time (a tick
     #: that wakes more than a period late is an overrun, each period it could not serve
     #: counted) before the run ends as ``rig_overrun`` (exit 3): the host, not the controller
@@ -114,11 +114,11 @@ class RunConfig:
     busy_poll_us: float | None = field(default=None, metadata={"min": 0.0, "max": 100000.0})
     #: the wire contract: "classic" (dbc/drive.dbc, 8-byte frames) or "fd" (dbc/drive_fd.dbc:
     #: one CAN FD SensorSample per sample and an FD command, bit rate switching on)
-    frame_format: str = field(default="classic", metadata=_choice("classic", "fd"))
+    frame_format: str = field(default="classic", metadata=choice("classic", "fd"))
     #: the bus's nominal bit rate and (FD) data-phase bit rate [bit/s]: for the analysis
     #: (drive-hil wcrt --scenario, docs/timing.md); a real adapter is configured with its own
-    bitrate: float = field(default=1_000_000.0, metadata=_pos() | {"max": 1_000_000.0})
-    data_bitrate: float = field(default=5_000_000.0, metadata=_pos() | {"max": 16_000_000.0})
+    bitrate: float = field(default=1_000_000.0, metadata=positive() | {"max": 1_000_000.0})
+    data_bitrate: float = field(default=5_000_000.0, metadata=positive() | {"max": 16_000_000.0})
 
     def busy_poll_s(self) -> float:
         """``busy_poll_us`` in seconds, its default resolved by the mode."""
@@ -140,74 +140,55 @@ class MotorConfig:
 @dataclass(frozen=True)
 class PlantConfig:
     substeps: int = field(default=2, metadata={"min": 1, "max": 1000})
-    v_dc: float = field(default=300.0, metadata=_pos())
+    v_dc: float = field(default=300.0, metadata=positive())
     initial_speed_rpm: float = 0.0
     #: the drive's own protection: trip to the safe state above these
-    max_current_a: float = field(default=30.0, metadata=_pos())
+    max_current_a: float = field(default=30.0, metadata=positive())
     #: the over-speed trip; at most what RotorSpeed carries (327.67 rad/s: 3129 rpm)
-    max_speed_rpm: float = field(default=3000.0, metadata=_pos())
+    max_speed_rpm: float = field(default=3000.0, metadata=positive())
 
 
 @dataclass(frozen=True)
 class LoadConfig:
-    kind: str = field(default="none", metadata=_choice("none", "constant", "step", "random"))
+    kind: str = field(default="none", metadata=choice("none", "constant", "step", "random"))
     #: constant and step: the torque [N m]; step: applied from start_s on
     torque_nm: float = 0.0
-    start_s: float = field(default=0.0, metadata=_nonneg())
+    start_s: float = field(default=0.0, metadata=nonneg())
     #: the load ends here (inf: never)
     end_s: float = field(default=math.inf, metadata={"min": 0.0, "unbounded": True})
     #: random: uniform in mean_nm +- bound_nm, a new value every hold_s
     mean_nm: float = 0.0
-    bound_nm: float = field(default=0.0, metadata=_nonneg())
-    hold_s: float = field(default=0.01, metadata=_pos())
+    bound_nm: float = field(default=0.0, metadata=nonneg())
+    hold_s: float = field(default=0.01, metadata=positive())
 
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    kind: str = field(default="step", metadata=_choice("step", "ramp", "trapezoid"))
+    kind: str = field(default="step", metadata=choice("step", "ramp", "trapezoid"))
     speed_rpm: float = 600.0
-    start_s: float = field(default=0.0, metadata=_nonneg())
+    start_s: float = field(default=0.0, metadata=nonneg())
     #: ramp and trapezoid: time from 0 to speed_rpm
-    ramp_s: float = field(default=0.05, metadata=_pos())
+    ramp_s: float = field(default=0.05, metadata=positive())
     #: trapezoid: time at speed_rpm before ramping back down to 0
-    hold_s: float = field(default=0.1, metadata=_nonneg())
+    hold_s: float = field(default=0.1, metadata=nonneg())
     i_d_a: float = 0.0
 
 
 @dataclass(frozen=True)
 class EstimateConfig:
-    """Seed 001's estimators; each can be switched off on its own."""
+    """``[controller.estimate]``: what every estimating controller shares. A motor kind's own
+    estimator keys (the PMSM's ``load``, ``flux``, ...) go to its controller table."""
 
-    load: bool = False  # MRAS load torque (eqs. 13-15)
-    flux: bool = False  # psi_m from the current observer (eq. 20)
-    resistance: bool = False  # r_s from the current observer (eq. 21)
-    #: initial estimates (absent: the controller model's values; T_L: 0)
-    r_s0: float | None = None
-    psi_m0: float | None = None
-    t_load0: float = 0.0
-    #: MRAS PI gains on v' b (eq. 15); absent: the defaults of
-    #: drive_hil.controller.laws.pmsm_mras.MrasGains, with their reasoning
-    k_tp: float | None = field(default=None, metadata=_nonneg())
-    k_ti: float | None = field(default=None, metadata=_nonneg())
-    #: current observer pole shift and the PI gains of eqs. 20-21; absent: ObserverGains'
-    g: float | None = field(default=None, metadata=_nonneg())
-    k_fp: float | None = field(default=None, metadata=_nonneg())
-    k_fi: float | None = field(default=None, metadata=_nonneg())
-    k_rp: float | None = field(default=None, metadata=_nonneg())
-    k_ri: float | None = field(default=None, metadata=_nonneg())
-    publish_period_s: float = field(default=1e-3, metadata=_pos())
+    #: how often the controller publishes its estimates (ControllerEstimates)
+    publish_period_s: float = field(default=1e-3, metadata=positive())
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    #: outer linear law of seed 001 eq. 10: s^2 + k_w2 s + k_w1 (and k_id for i_d)
-    k_w1: float = field(default=10000.0, metadata=_nonneg())
-    k_w2: float = field(default=140.0, metadata=_nonneg())
-    #: integral of the speed error (removes the load's steady error until T_L is estimated)
-    k_w0: float = field(default=2.0e5, metadata=_nonneg())
-    k_id: float = field(default=1000.0, metadata=_nonneg())
-    #: integral of the i_d error (not in the paper; for periods well above 0.1 ms)
-    k_id0: float = field(default=0.0, metadata=_nonneg())
+    """``[controller]``: what every controller has. The keys of the motor kind's own table
+    (its gains, laws, estimators: ``MotorKind.controller_table``) sit in the same TOML table
+    and land in ``settings``."""
+
     #: rotor advance used in the inverse Park transform, in control periods (absent: 0.5 in
     #: lockstep, where a command acts at once, 1.5 in real time, where it acts a period later)
     angle_advance_periods: float | None = None
@@ -216,49 +197,32 @@ class ControllerConfig:
     #: after the emulator reports its safe state, ask it to reset after this long (absent:
     #: never; the safe state then lasts to the end of the run)
     reset_after_s: float | None = None
-    #: SRM (seed 000): commutation, update law, current gain K_I [1/s], speed-law bandwidths
-    #: lambda_p, lambda_w [rad/s] (eq. 8), current command limit, balanced overlap
-    commutator: str = field(default="simple", metadata=_choice("simple", "balanced"))
-    update_law: str = field(default="known", metadata=_choice(
-        "known", "lyapunov", "gradient", "normalized_gradient", "least_squares", "ls_forgetting"))
-    #: SRM adaptive laws: the adaptation gain (absent: the law's default) and how wrong the
-    #: controller's model starts (0.2: r, J, B 20 % high, c0 20 % low, c1 10 % low)
-    adapt_gain: float | None = field(default=None, metadata=_nonneg())
-    model_error: float = field(default=0.0, metadata={"min": -0.5, "max": 0.5})
-    #: SRM adaptive laws: gain on the integral of the speed error added to eq. 21 [1/s^3]
-    #: (not in the seed: it removes the steady speed error that a model mismatch leaves
-    #: under load; 0 is the law as printed). Below K_a K_w for stability.
-    k_e0: float = field(default=0.0, metadata=_nonneg())
-    #: SRM ls_forgetting: the forgetting factor lambda of eq. 34 [1/s]
-    forgetting: float = field(default=0.5, metadata=_nonneg())
-    k_i: float = field(default=2000.0, metadata=_pos())
-    lambda_p: float = field(default=40.0, metadata=_pos())
-    lambda_w: float = field(default=40.0, metadata=_pos())
-    i_max: float = field(default=50.0, metadata=_pos())
-    overlap_deg: float = field(default=60.0, metadata={"min": 1.0, "max": 60.0})
+    estimate: EstimateConfig = field(default_factory=EstimateConfig)
     #: the controller's model of the motor, a ``[controller.model]`` table of the motor
     #: kind's parameters (absent: the plant's own values)
-    model: Any = None
-    estimate: EstimateConfig = field(default_factory=EstimateConfig)
+    model: Any = field(default=None, metadata={"internal": True})
+    #: the motor kind's own controller settings (an instance of its controller_table)
+    settings: Any = field(default=None, metadata={"internal": True})
 
 
 @dataclass(frozen=True)
 class CriteriaConfig:
-    speed_final_error_rpm: float = field(default=1.0, metadata=_limit(exclusive=True))
-    i_d_final_error_a: float = field(default=0.05, metadata=_limit(exclusive=True))
-    speed_rms_error_rpm: float = field(default=math.inf, metadata=_limit(exclusive=True))
+    """``[criteria]``: the pass criteria of every run. A motor kind's own criteria keys
+    (``MotorKind.criteria_table``) sit in the same TOML table and land in ``settings``."""
+
+    speed_final_error_rpm: float = field(default=1.0, metadata=limit(exclusive=True))
+    speed_rms_error_rpm: float = field(default=math.inf, metadata=limit(exclusive=True))
     lost_frames: int = field(default=0, metadata={"min": 0})
     #: real time: deadline misses (commands late or missing) per cycle at most
-    miss_rate: float = field(default=math.inf, metadata=_limit())
+    miss_rate: float = field(default=math.inf, metadata=limit())
     #: a run that enters the safe state (and, in real time, leaves it) may still pass
     safe_state_allowed: bool = False
     #: every enabled estimate ends within this relative error of the truth
-    estimate_rel_error: float = field(default=math.inf, metadata=_limit(exclusive=True))
+    estimate_rel_error: float = field(default=math.inf, metadata=limit(exclusive=True))
     #: the final errors are averaged over this last part of the run
-    final_window_s: float = field(default=0.02, metadata=_pos())
-    #: SRM: torque ripple at most (definition: drive_hil/report.py torque_ripple) and its window
-    torque_ripple: float = field(default=math.inf, metadata=_limit(exclusive=True))
-    ripple_window_s: float = field(default=0.02, metadata=_pos())
+    final_window_s: float = field(default=0.02, metadata=positive())
+    #: the motor kind's own criteria (an instance of its criteria_table)
+    settings: Any = field(default=None, metadata={"internal": True})
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drive_hil.errors import ConfigError
+from drive_hil.summaries import ControllerSummary, EmulatorSummary
 from drive_hil.wire.e2e import COUNTER_MODULO, protect
 from drive_hil.wire.protocol import Protocol
 
@@ -348,11 +349,11 @@ def with_fault_roles(faults: tuple[FaultConfig, ...], emulator_alone: bool
                  and direction_of(f) == "command" else f for f in faults)
 
 
-def fault_table(faults: tuple[FaultConfig, ...], emu: dict[str, Any],
-                ctrl: dict[str, Any] | None) -> list[dict[str, Any]]:
+def fault_table(faults: tuple[FaultConfig, ...], emu: EmulatorSummary,
+                ctrl: ControllerSummary | None) -> list[dict[str, Any]]:
     """One entry per configured fault: injected by the sender, detected by the receiver."""
     out = []
-    c = ctrl or {}
+    c: dict[str, Any] = dict(ctrl) if ctrl is not None else {}
     for i, f in enumerate(faults):
         key = str(i)
         injected = (int(emu.get("faults_injected", {}).get(key, 0))

@@ -14,6 +14,7 @@ from drive_hil import motors
 from drive_hil.config import Scenario
 from drive_hil.faults import fault_table
 from drive_hil.references import SpeedReference
+from drive_hil.summaries import ControllerSummary, EmulatorSummary
 from drive_hil.trace import Trace, as_source, last
 from drive_hil.units import RPM
 
@@ -52,45 +53,6 @@ def tracking(sc: Scenario, trace: Trace) -> dict[str, Any]:
     if has_i_d:
         out["i_d_final_error_a"] = float(abs(final_i_d / n_final))
     return out
-
-
-def torque_ripple(sc: Scenario, trace: Trace) -> float | None:
-    """Torque ripple over the steady intervals: rms of T_e minus its moving mean (a centred
-    window of ``criteria.ripple_window_s``), divided by the mean |T_e| there. Steady: the
-    speed command constant and not zero, from ``ripple_window_s`` after it became so. Read
-    chunk by chunk, each with a halo of two windows, so that the windows see what they would
-    see on the whole trace."""
-    src = as_source(trace)
-    if src.size < 10:
-        return None
-    t01 = next(src.chunks(["t"], rows=2))
-    dt = float(t01.core("t")[1] - t01.core("t")[0])
-    win = max(3, round(sc.criteria.ripple_window_s / dt) | 1)
-    if 2 * win >= src.size:  # too short to have a steady interval of one window: no value
-        return None
-    ref = SpeedReference(sc.reference)
-    n_steady = 0
-    s_abs = s_sq = 0.0
-    for c in src.chunks(["t", "t_e"], halo=2 * win):
-        t, te = c.cols["t"], c.cols["t_e"]
-        w_ref = np.array([ref(float(ti))[0] for ti in t])
-        dw = np.array([ref(float(ti))[1] for ti in t])
-        mean = np.convolve(te, np.ones(win) / win, mode="same")
-        steady = (np.abs(dw) < 1e-9) & (np.abs(w_ref) > 1e-6)
-        # leave out the settling after each change and the window's own edges
-        settle = np.convolve(~steady, np.ones(2 * win), mode="same") > 0
-        steady &= ~settle
-        core = slice(c.left, c.left + c.hi - c.lo)
-        st, te_c, mean_c = steady[core], te[core], mean[core]
-        n_steady += int(st.sum())
-        s_abs += np.sum(np.abs(te_c[st]))
-        s_sq += np.sum((te_c[st] - mean_c[st]) ** 2)
-    if n_steady < win:
-        return None
-    level = float(s_abs / n_steady)
-    if level <= 0:
-        return None
-    return float(np.sqrt(s_sq / n_steady) / level)
 
 
 def estimates(sc: Scenario, series: dict[str, list[float]],
@@ -154,7 +116,7 @@ def _rate(hz: float) -> str:
     return f"{hz / 1000:g} kHz" if hz >= 1000 else f"{hz:g} Hz"
 
 
-def rig_overrun_problem(sc: Scenario, emu: dict[str, Any]) -> str:
+def rig_overrun_problem(sc: Scenario, emu: EmulatorSummary) -> str:
     """One line for a run the rig could not hold, its host's floor beside it."""
     o = emu.get("overrun") or {}
     floor = emu.get("floor") or {}
@@ -169,7 +131,7 @@ def rig_overrun_problem(sc: Scenario, emu: dict[str, Any]) -> str:
             f"{floor_text}; `drive-hil doctor` lists the rates this host holds")
 
 
-def problems_of(sc: Scenario, emu: dict[str, Any] | None, ctrl: dict[str, Any] | None,
+def problems_of(sc: Scenario, emu: EmulatorSummary | None, ctrl: ControllerSummary | None,
                 controller_expected: bool = True) -> list[str]:
     """How each node ended, each line naming its side. The one place that says it: the
     runner, the emulator alone and the in-process API all use it."""
@@ -197,7 +159,7 @@ def problems_of(sc: Scenario, emu: dict[str, Any] | None, ctrl: dict[str, Any] |
     return out
 
 
-def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None) -> list[str]:
+def second_senders(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary | None) -> list[str]:
     """Frames on a node's own IDs that it did not send: another node of its kind on the axis
     (two runs on one bus and axis, a forgotten ECU)."""
     out = []
@@ -207,7 +169,7 @@ def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | Non
                    "emulator's IDs "
                    "(its sensor frames, EmulatorStatus) that this emulator did not "
                    "send: is a second emulator on the bus?")
-    n = (ctrl or {}).get("rx_rejected", {}).get("foreign_sender", 0)
+    n = ctrl["rx_rejected"].get("foreign_sender", 0) if ctrl is not None else 0
     if n:
         out.append(f"bus: another sender on axis {sc.run.axis}: {n} frames with the "
                    "controller's IDs (VoltageCommand, ControllerEstimates, DriveRequest) that this "
@@ -215,14 +177,14 @@ def second_senders(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | Non
     return out
 
 
-def period_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None
+def period_problems(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary | None
                     ) -> list[str]:
     """A controller at another period than the run's: drive-hil's own checks the period the
     emulator announces (EmulatorTiming); in real time the emulator checks the commands'
     intervals against the control period."""
     out = []
     cp = sc.run.control_period_s
-    announced = (ctrl or {}).get("emulator_period_s")
+    announced = ctrl["emulator_period_s"] if ctrl is not None else None
     if announced is not None and abs(announced - cp) > 0.5e-6:
         out.append("controller: the emulator announced a control period of "
                    f"{announced * 1e3:.4g} ms, "
@@ -238,7 +200,7 @@ def period_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | No
     return out
 
 
-def saturation_problems(emu: dict[str, Any]) -> list[str]:
+def saturation_problems(emu: EmulatorSummary) -> list[str]:
     """Sensor values the wire's range clipped: the controller saw a false value."""
     out = []
     for signal, s in (emu.get("sensor_saturation") or {}).items():
@@ -255,33 +217,34 @@ def _criterion(name: str, value: float | None, limit: float) -> dict[str, Any]:
             "passed": bool(ok)}
 
 
-def _loop_wall(emu: dict[str, Any]) -> float:
+def _loop_wall(emu: EmulatorSummary) -> float:
     return float(emu.get("loop_wall_time_s") or emu.get("wall_time_s") or 0.0)
 
 
-def frame_counts(emu: dict[str, Any], ctrl: dict[str, Any] | None
+def frame_counts(emu: EmulatorSummary, ctrl: ControllerSummary | None
                  ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The frames both nodes counted, and the E2E states of every message."""
-    c_e2e = (ctrl or {}).get("e2e", {})
+    c_e2e = ctrl["e2e"] if ctrl is not None else {}
     e2e_all = {**c_e2e, **emu.get("e2e", {})}
     e2e_errors = sum(v.get("WRONGCRC", 0) + v.get("WRONGSEQUENCE", 0) + v.get("REPEATED", 0)
                      for v in e2e_all.values())
     sensor_lost = sum(c_e2e.get(m, {}).get("lost", 0)
                       for m in ("EncoderSample", "PhaseCurrents", "SensorSample"))
     frames = {
-        "tx": emu["frames"]["tx"] + (ctrl or {}).get("frames", {}).get("tx", 0),
-        "rx": emu["frames"]["rx"] + (ctrl or {}).get("frames", {}).get("rx", 0),
+        "tx": emu["frames"]["tx"] + (ctrl["frames"]["tx"] if ctrl is not None else 0),
+        "rx": emu["frames"]["rx"] + (ctrl["frames"]["rx"] if ctrl is not None else 0),
         "lost": emu["commands"]["lost"] + sensor_lost,
         "late": emu["commands"]["late"],
         "e2e_errors": e2e_errors,
-        "incomplete_samples": (ctrl or {}).get("incomplete_samples", 0),
+        "incomplete_samples": ctrl["incomplete_samples"] if ctrl is not None else 0,
         "rejected": emu["rx_counters"]["rejected"]
-        + sum(v for k, v in (ctrl or {}).get("rx_rejected", {}).items() if k != "other_axis"),
+        + (sum(v for k, v in ctrl["rx_rejected"].items() if k != "other_axis")
+           if ctrl is not None else 0),
     }
     return frames, e2e_all
 
 
-def run_criteria(sc: Scenario, emu: dict[str, Any], trace: Trace,
+def run_criteria(sc: Scenario, emu: EmulatorSummary, measured: dict[str, Any],
                  track: dict[str, Any], est: dict[str, Any], lost: int,
                  miss_rate: float) -> list[dict[str, Any]]:
     """The scenario's pass criteria: the generic ones, then the motor kind's."""
@@ -295,14 +258,12 @@ def run_criteria(sc: Scenario, emu: dict[str, Any], trace: Trace,
     criteria = [*est_criteria,
         _criterion("speed_final_error_rpm", track["speed_final_error_rpm"],
                    cr.speed_final_error_rpm),
-        *([_criterion("i_d_final_error_a", track["i_d_final_error_a"], cr.i_d_final_error_a)]
-          if "i_d_final_error_a" in track else []),
+        *(_criterion(*c) for c in kind.tracking_criteria(sc, track, measured)),
         _criterion("speed_rms_error_rpm", track["speed_rms_error_rpm"], cr.speed_rms_error_rpm),
         _criterion("lost_frames", float(lost), float(cr.lost_frames)),
         _criterion("missing_cycles", float(sc.cycles - emu["cycles"]), 0.0),
+        *(_criterion(*c) for c in kind.criteria(sc, track, measured)),
     ]
-    if math.isfinite(cr.torque_ripple) and kind.ripple:
-        criteria.append(_criterion("torque_ripple", torque_ripple(sc, trace), cr.torque_ripple))
     if math.isfinite(cr.miss_rate):
         criteria.append(_criterion("miss_rate", miss_rate, cr.miss_rate))
     return criteria
@@ -312,7 +273,7 @@ def run_criteria(sc: Scenario, emu: dict[str, Any], trace: Trace,
 RIG_ENDINGS = ("rig_overrun", "record_error")
 
 
-def judged_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | None,
+def judged_problems(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary | None,
                     run_problems: list[str], criteria: list[dict[str, Any]],
                     controller_expected: bool) -> tuple[list[str], list[str]]:
     """(problems, not_judged): every line naming its side; after the rig's overrun, what
@@ -333,8 +294,8 @@ def judged_problems(sc: Scenario, emu: dict[str, Any], ctrl: dict[str, Any] | No
 def build_report(
     sc: Scenario,
     bus: str,
-    emu: dict[str, Any],
-    ctrl: dict[str, Any] | None,
+    emu: EmulatorSummary,
+    ctrl: ControllerSummary | None,
     trace: Trace,
     processes: dict[str, int | None],
     wall_time_s: float,
@@ -350,7 +311,8 @@ def build_report(
     cr = sc.criteria
     kind = motors.get(sc.motor.kind)
     est = estimates(sc, emu.get("estimates_series", {}), trace)
-    criteria = run_criteria(sc, emu, trace, track, est, frames["lost"], misses / cycles)
+    measured = kind.measures(sc, trace)  # the kind's own measures (the SRM's torque_ripple)
+    criteria = run_criteria(sc, emu, measured, track, est, frames["lost"], misses / cycles)
     problems, not_judged = judged_problems(sc, emu, ctrl, problems, criteria,
                                            controller_expected)
     safe_ok = cr.safe_state_allowed or not emu["safe_state"]["entered"]
@@ -376,7 +338,7 @@ def build_report(
         "processes": processes,
         "frames": frames,
         "tracking": track,
-        "torque_ripple": torque_ripple(sc, trace) if kind.ripple else None,
+        **measured,
         "estimates": est,
         "latency_us": {k: emu["latency_us"][k] for k in ("p50", "p99", "max")},
         "latency_histogram": emu["latency_histogram"],
@@ -386,9 +348,10 @@ def build_report(
            if "tick_jitter_us" in emu else {}),
         "deadline_misses": misses,
         "miss_rate": misses / cycles,
-        "controller_compute_us": (ctrl or {}).get("compute_us"),
-        "timing": {"emulator": emu.get("timing", {}), "controller": (ctrl or {}).get("timing", {}),
-                   "compute_overruns": (ctrl or {}).get("compute_overruns", 0)},
+        "controller_compute_us": ctrl["compute_us"] if ctrl is not None else None,
+        "timing": {"emulator": emu["timing"],
+                   "controller": ctrl["timing"] if ctrl is not None else {},
+                   "compute_overruns": ctrl["compute_overruns"] if ctrl is not None else 0},
         "faults": fault_table(sc.faults, emu, ctrl),
         "events": emu.get("events", []),
         "e2e": e2e_all,

@@ -28,7 +28,7 @@ import time
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -52,6 +52,7 @@ from drive_hil.records import (
     remove_outputs,
 )
 from drive_hil.signals import NODE, STOP_SIGNALS
+from drive_hil.summaries import ControllerSummary, EmulatorSummary
 from drive_hil.trace import MemoryTrace, NpzTrace, SpoolTrace, TraceSource
 from drive_hil.wire.bus import BusSpec, check_multicast_confined, open_link
 from drive_hil.wire.frames import heard
@@ -281,7 +282,7 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
 
 
 def _emulator_results(sc: Scenario, spec: BusSpec, out: Path, standalone: bool, result: Any,
-                      summary: dict[str, Any], series: dict[str, Any],
+                      summary: EmulatorSummary, series: dict[str, Any],
                       recorder: StreamRecorder, applied: dict[str, Any]) -> int:
     """emulator.json, and the exit status: under ``drive-hil run`` (which judges) 0 when the
     run finished, 2 when a record could not be written, else 1; alone, its own report."""
@@ -651,8 +652,10 @@ def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
     from drive_hil.report import build_report
 
     log_frames, disk = _finalize_keeping(out, sc.run.log_file, problems)
-    emu = _read_json(out / EMULATOR_JSON)
-    ctrl = _read_json(out / CONTROLLER_JSON)
+    # the nodes' own files, written by drive-hil's node processes: their shape is the
+    # summaries' (drive_hil.summaries)
+    emu = cast("EmulatorSummary | None", _read_json(out / EMULATOR_JSON))
+    ctrl = cast("ControllerSummary | None", _read_json(out / CONTROLLER_JSON))
     trace = _load_trace(out)
     if emu is None:
         problems.append("rig: the emulator wrote no results"

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from drive_hil import motors
-from drive_hil.config import MotorConfig, Scenario
+from drive_hil.config import ControllerConfig, CriteriaConfig, MotorConfig, Scenario
 from drive_hil.errors import ConfigError, did_you_mean
 from drive_hil.faults import WIRE_FAULTS, validate_faults
 from drive_hil.units import RPM
@@ -177,27 +177,74 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
 
 
 def scenario_from_dict(data: dict[str, Any]) -> Scenario:
-    """A validated :class:`Scenario` from a TOML-shaped dict (overrides already applied)."""
+    """A validated :class:`Scenario` from a TOML-shaped dict (overrides already applied).
+    ``[controller]`` and ``[criteria]`` hold the shared keys and the motor kind's own: each
+    key goes to the table that declares it (``MotorKind.controller_table``,
+    ``criteria_table``)."""
     data = dict(data)
     motor_data = data.pop("motor", {})
     if not isinstance(motor_data, dict):
         raise ConfigError(f"motor: expected a table, got {motor_data!r}")
+    motor = _motor(motor_data)
+    kind = motors.get(motor.kind)
     controller = data.get("controller", {})
     model_data = None
     if isinstance(controller, dict) and "model" in controller:
         controller = dict(controller)
         model_data = controller.pop("model")
-        data["controller"] = controller
+    data["controller"], own_controller = _split(ControllerConfig, kind.controller_table,
+                                                controller, "controller")
+    data["criteria"], own_criteria = _split(CriteriaConfig, kind.criteria_table,
+                                            data.get("criteria", {}), "criteria")
     sc = _build(Scenario, data, "")
-    motor = _motor(motor_data)
     model = None
     if model_data is not None:
-        model = motors.get(motor.kind).params_from(
-            _table(motor.kind, model_data, "controller.model"), "controller.model")
-    sc = dataclasses.replace(sc, motor=motor,
-                             controller=dataclasses.replace(sc.controller, model=model))
+        model = kind.params_from(_table(motor.kind, model_data, "controller.model"),
+                                 "controller.model")
+    sc = dataclasses.replace(
+        sc, motor=motor,
+        controller=dataclasses.replace(sc.controller, model=model, settings=_own(
+            kind.controller_table, own_controller, "controller")),
+        criteria=dataclasses.replace(sc.criteria, settings=_own(
+            kind.criteria_table, own_criteria, "criteria")))
     _cross_check(sc)
     return sc
+
+
+def _public_fields(cls: Any) -> dict[str, Any]:
+    return {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+
+
+def _split(shared: Any, own: Any, data: Any, prefix: str) -> tuple[Any, dict[str, Any]]:
+    """A TOML table's keys between the shared table and the motor kind's own (``own`` may
+    be None); a sub-table both declare is split the same way. Unknown keys are one error
+    naming every known key."""
+    if not isinstance(data, dict):
+        return data, {}  # _build says what is wrong with it
+    shared_f = _public_fields(shared)
+    own_f = _public_fields(own) if own is not None else {}
+    mine: dict[str, Any] = {}
+    theirs: dict[str, Any] = {}
+    unknown = sorted(k for k in data if k not in shared_f and k not in own_f)
+    if unknown:
+        known = {**shared_f, **own_f}
+        raise ConfigError(f"unknown key {', '.join(unknown)} in [{prefix}]; "
+                          f"{did_you_mean(unknown[0], known)}"
+                          f"known: {', '.join(sorted(known))}")
+    for k, v in data.items():
+        if k in shared_f and k in own_f and isinstance(v, dict):
+            mine[k], theirs[k] = _split(typing.get_type_hints(shared)[k],
+                                        typing.get_type_hints(own)[k], v, f"{prefix}.{k}")
+        elif k in own_f:
+            theirs[k] = v
+        else:
+            mine[k] = v
+    return mine, theirs
+
+
+def _own(table: type | None, data: dict[str, Any], prefix: str) -> Any:
+    """The motor kind's own table, with its defaults where the scenario is silent."""
+    return _build(table, data, prefix) if table is not None else None
 
 
 def _table(kind: str, value: Any, path: str) -> Any:

@@ -24,7 +24,7 @@ def test_seed_scenario_tracks_speed_and_i_d() -> None:
     tr = tracking(sc, e.trace)
     assert e.exit_reason == "finished" and c.exit_reason == "finished"
     assert tr["speed_final_error_rpm"] < sc.criteria.speed_final_error_rpm
-    assert tr["i_d_final_error_a"] < sc.criteria.i_d_final_error_a
+    assert tr["i_d_final_error_a"] < sc.criteria.settings.i_d_final_error_a
     # the reference model (eq. 11, zeta = 0.7) overshoots 600 rpm by about 4.6 %
     w = e.trace["omega_m"] / RPM
     t = e.trace["t"]
@@ -37,7 +37,7 @@ def test_without_integral_the_load_leaves_the_predicted_steady_error() -> None:
     k_w1 e_w + k_w2 y2 = 0 with y2 = (n_p/j) T_L, i.e. e_mech = -k_w2 T_L / (j k_w1)."""
     sc, e, _ = run_in_process(["controller.k_w0=0", "run.duration_s=0.4"], "cl-noint")
     p = sc.plant_params()
-    c = sc.controller
+    c = sc.controller.settings
     expected_rpm = -c.k_w2 * sc.load.torque_nm / (p.j * c.k_w1) / RPM
     t, w = e.trace["t"], e.trace["omega_m"] / RPM
     steady = w[t > 0.35].mean() - sc.reference.speed_rpm

@@ -7,13 +7,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import pytest
 
 from drive_hil import motors
 from drive_hil.config import Scenario
+from drive_hil.emulator.plant.rk4 import rk4_stepper
 from drive_hil.errors import ConfigError
 from drive_hil.report import build_report
 from drive_hil.scenario import scenario_from_dict
@@ -57,19 +58,8 @@ class DcAdapter:
         return (0.0, 0.0, 0.0)
 
     def stepper(self) -> Callable[..., Any]:
-        p, n = self.params, self.sc.plant.substeps
-        h = self.sc.run.control_period_s / n
-
-        def step(x: Any, u: Any) -> Any:
-            for _ in range(n):  # RK4
-                k1 = dc_derivatives(x, u, p)
-                k2 = dc_derivatives(tuple(a + h / 2 * b for a, b in zip(x, k1, strict=True)), u, p)
-                k3 = dc_derivatives(tuple(a + h / 2 * b for a, b in zip(x, k2, strict=True)), u, p)
-                k4 = dc_derivatives(tuple(a + h * b for a, b in zip(x, k3, strict=True)), u, p)
-                x = tuple(a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
-                          for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True))
-            return x
-        return step
+        return rk4_stepper(dc_derivatives, self.params, self.sc.run.control_period_s,
+                           self.sc.plant.substeps)
 
     def angle_speed(self, x: Any) -> tuple[float, float]:
         return x[2], x[1]
@@ -97,14 +87,25 @@ class DcAdapter:
         return None
 
 
+@dataclass(frozen=True)
+class DcGains:
+    """The DC toy's own [controller] keys: the two loops' bandwidths and the current limit."""
+
+    speed_bandwidth: float = field(default=100.0, metadata={"min": 0.0, "exclusive": True})
+    speed_integral: float = field(default=2000.0, metadata={"min": 0.0})
+    current_bandwidth: float = field(default=1000.0, metadata={"min": 0.0, "exclusive": True})
+    i_max: float = field(default=10.0, metadata={"min": 0.0, "exclusive": True})
+
+
 class DcStage:
-    """Cascaded PI: speed to current, current to armature voltage."""
+    """Cascaded PI: speed to current, current to armature voltage; gains from [controller]."""
 
     estimate_sets: ClassVar[dict[str, tuple[str, ...]]] = {}
     publishes = False
 
     def __init__(self, sc: Scenario) -> None:
         self.p, self.dt = sc.controller_model(), sc.run.control_period_s
+        self.g: DcGains = sc.controller.settings
         self.w_ref = sc.reference.speed_rpm * RPM
         self.reset()
 
@@ -113,15 +114,16 @@ class DcStage:
 
     def step(self, k: int, theta_m: float, omega_m: float,
              currents: tuple[float, float, float]) -> tuple[float, float, float]:
-        p, dt = self.p, self.dt
-        e_w = self.w_ref - omega_m  # speed loop at 100 rad/s
-        i_ref = p.j * 100.0 / p.k * e_w + p.j * 2000.0 / p.k * self.iw
-        if abs(i_ref) < 10.0:  # below the drive's 30 A trip; no wind-up while limited
+        p, g, dt = self.p, self.g, self.dt
+        e_w = self.w_ref - omega_m
+        i_ref = p.j * g.speed_bandwidth / p.k * e_w + p.j * g.speed_integral / p.k * self.iw
+        if abs(i_ref) < g.i_max:  # below the drive's 30 A trip; no wind-up while limited
             self.iw += e_w * dt
-        i_ref = max(-10.0, min(10.0, i_ref))
-        e_i = i_ref - currents[0]  # current loop at 1000 rad/s
+        i_ref = max(-g.i_max, min(g.i_max, i_ref))
+        e_i = i_ref - currents[0]
         self.ii += e_i * dt
-        v = p.l * 1000.0 * e_i + p.r * 1000.0 * self.ii + p.k * omega_m
+        v = (p.l * g.current_bandwidth * e_i + p.r * g.current_bandwidth * self.ii
+             + p.k * omega_m)
         return 0.5 * v, -0.5 * v, 0.0
 
     def estimates(self) -> dict[str, float]:
@@ -135,19 +137,35 @@ class DcStage:
 def dc_kind() -> Iterator[motors.MotorKind]:
     kind = motors.register(motors.MotorKind(
         name="dc", description="toy DC motor (test)", table=DcParams, plant=DcAdapter,
-        stage=DcStage, current_series=("i_a",), voltage_series=("v",)))
+        stage=DcStage, controller_table=DcGains, current_series=("i_a",),
+        voltage_series=("v",)))
     yield kind
     motors.unregister("dc")
 
 
-def dc_scenario(**motor: float) -> Scenario:
+def dc_scenario(controller: dict[str, Any] | None = None, **motor: float) -> Scenario:
     return scenario_from_dict({
         "name": "dc_toy",
         "run": {"duration_s": 0.3, "control_period_s": 1e-4},
         "motor": {"kind": "dc", "dc": dict(motor)},
+        "controller": controller or {},
         "reference": {"kind": "step", "speed_rpm": 600.0},
         "criteria": {"speed_final_error_rpm": 1.0},
     })
+
+
+def test_the_toy_gets_its_gains_from_controller_through_its_own_table(dc_kind: Any) -> None:
+    assert dc_scenario().controller.settings == DcGains()
+    sc = dc_scenario({"speed_bandwidth": 50.0, "reset_after_s": 0.1})
+    assert sc.controller.settings.speed_bandwidth == 50.0  # its own key
+    assert sc.controller.reset_after_s == 0.1  # a key every controller has
+    with pytest.raises(ConfigError, match=r"controller\.i_max: must be > 0"):
+        dc_scenario({"i_max": 0.0})
+    # the PMSM's gains are not the toy's: one line, with what it does take
+    with pytest.raises(ConfigError, match=r"unknown key k_w1 in \[controller\].*speed_bandwidth"):
+        dc_scenario({"k_w1": 1.0})
+    with pytest.raises(ConfigError, match=r"unknown key torque_ripple in \[criteria\]"):
+        scenario_from_dict({"motor": {"kind": "dc"}, "criteria": {"torque_ripple": 0.1}})
 
 
 def test_a_toy_dc_motor_added_through_the_registry_runs_closed_loop(dc_kind: Any) -> None:

@@ -48,7 +48,7 @@ def _load_error_poles(sc: Scenario) -> np.ndarray:
     """Poles of (y~1, y~2, integral of the load estimate) under the scenario's gains:
     y~1' = y~2 - c dT,  y~2' = -k_w1 y~1 - k_w2 y~2,  T_hat = I + k_tp s, I' = k_ti s,
     s = (P b)_1 y~1 + (P b)_2 y~2, c = n_p/j."""
-    c_ = sc.controller
+    c_ = sc.controller.settings
     m = sc.controller_model()
     load_est = PmsmStage(sc).load_est
     assert load_est is not None

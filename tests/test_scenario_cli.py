@@ -27,7 +27,23 @@ def test_an_unstable_srm_speed_loop_is_refused() -> None:
     # the SRM kind's own check (drive_hil.motors.srm): K_e0 < K_a K_w
     with pytest.raises(ConfigError, match="makes the SRM speed loop unstable"):
         load_scenario("scenarios/srm_trapezoid.toml", ["controller.k_e0=2e5"])
-    load_scenario("scenarios/pmsm_seed.toml", ["controller.k_e0=2e5"])  # not an SRM key there
+
+
+def test_a_key_of_another_motor_kind_is_an_unknown_key() -> None:
+    """[controller] and [criteria] take the shared keys and the motor kind's own: the SRM's
+    law on a PMSM (or the PMSM's gains on an SRM) is refused, naming what the kind takes."""
+    with pytest.raises(ConfigError, match=r"unknown key k_e0 in \[controller\].*k_w1"):
+        load_scenario("scenarios/pmsm_seed.toml", ["controller.k_e0=2e5"])
+    with pytest.raises(ConfigError, match=r"unknown key k_w1 in \[controller\].*update_law"):
+        load_scenario("scenarios/srm_trapezoid.toml", ["controller.k_w1=1"])
+    with pytest.raises(ConfigError, match=r"unknown key load in \[controller.estimate\]"):
+        load_scenario("scenarios/srm_trapezoid.toml", ["controller.estimate.load=true"])
+    with pytest.raises(ConfigError, match=r"unknown key torque_ripple in \[criteria\]"):
+        load_scenario("scenarios/pmsm_seed.toml", ["criteria.torque_ripple=0.1"])
+    srm = load_scenario("scenarios/srm_trapezoid.toml",
+                        ["criteria.torque_ripple=0.4", "controller.estimate.publish_period_s=2e-3"])
+    assert srm.criteria.settings.torque_ripple == 0.4  # the kind's own criterion
+    assert srm.controller.estimate.publish_period_s == 2e-3  # shared by every kind
 
 
 @pytest.mark.parametrize(
@@ -42,12 +58,17 @@ def test_an_unstable_srm_speed_loop_is_refused() -> None:
         ("run.watchdog_periods=3000", "must be <= 2000"),
         ("run.log_file=\"x.zip\"", "unsupported log format"),
         ("run.duration_s=nan", "NaN"),
-        ("controller.adapt_gain=-1", "controller.adapt_gain: must be >= 0"),
+        ("controller.k_w1=-1", "controller.k_w1: must be >= 0"),
     ],
 )
 def test_bad_values_name_the_key(scenario_path: Path, override: str, message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         load_scenario(scenario_path, [override])
+
+
+def test_a_bad_value_of_the_kinds_own_key_names_it() -> None:
+    with pytest.raises(ConfigError, match=r"controller\.adapt_gain: must be >= 0"):
+        load_scenario("scenarios/srm_trapezoid.toml", ["controller.adapt_gain=-1"])
 
 
 def test_override_values_are_toml_with_bare_string_fallback() -> None:

@@ -24,8 +24,9 @@ from drive_hil.controller.laws.srm_adaptive import (
 )
 from drive_hil.emulator.plant import srm
 from drive_hil.models.srm import SrmModel
+from drive_hil.motors.srm import torque_ripple
 from drive_hil.report import estimates as report_estimates
-from drive_hil.report import torque_ripple, tracking
+from drive_hil.report import tracking
 
 from .helpers import run_nodes
 

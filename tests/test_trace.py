@@ -95,8 +95,9 @@ def _whole_array_tracking(t: np.ndarray, err: np.ndarray, i_d: np.ndarray, windo
 def test_report_measures_over_chunks_equal_the_whole_array_ones(tmp_path: Path,
                                                                rows: int | None) -> None:
     """One chunk gives the whole-array numbers to the last bit; many chunks agree to 1e-12."""
+    from drive_hil.motors.srm import torque_ripple
     from drive_hil.references import SpeedReference
-    from drive_hil.report import torque_ripple, tracking
+    from drive_hil.report import tracking
     from drive_hil.scenario import load_scenario
     from drive_hil.units import RPM
 
@@ -117,15 +118,17 @@ def test_report_measures_over_chunks_equal_the_whole_array_ones(tmp_path: Path,
         assert tracking(sc, cols) == got  # a dict in memory goes the same way
     else:
         assert got4 == pytest.approx(want, rel=1e-12, abs=0)
-    whole = torque_ripple(sc, cols)
+    srm = load_scenario("srm_trapezoid")  # the torque ripple is the SRM's measure
+    whole = torque_ripple(srm, cols)
     assert whole is not None
-    assert torque_ripple(sc, src) == pytest.approx(whole, rel=1e-12, abs=0)
+    assert torque_ripple(srm, src) == pytest.approx(whole, rel=1e-12, abs=0)
 
 
 def _peak_mib(tmp: Path, n: int) -> float:
     """numpy's and Python's peak memory while finalize writes trace.npz from an n-row spool
     and the report and the plots read it."""
-    from drive_hil.report import torque_ripple, tracking
+    from drive_hil.motors.srm import torque_ripple
+    from drive_hil.report import tracking
     from drive_hil.scenario import load_scenario
 
     sc = load_scenario("pmsm_seed")
@@ -136,7 +139,7 @@ def _peak_mib(tmp: Path, n: int) -> float:
         write_npz(tmp / TRACE_SPOOL, tmp / TRACE_NPZ)
         src = NpzTrace(tmp / TRACE_NPZ)
         tracking(sc, src)
-        torque_ripple(sc, src)
+        torque_ripple(load_scenario("srm_trapezoid"), src)
         envelope(src, ["omega_m", "i_d", "t_e", "t_load"])
         return tracemalloc.get_traced_memory()[1] / 2**20
     finally:

@@ -30,6 +30,7 @@ from drive_hil.controller.stages import ControlStage
 from drive_hil.engine_choice import requested
 from drive_hil.errors import Interrupted
 from drive_hil.faults import WireFaults
+from drive_hil.summaries import ControllerSummary
 from drive_hil.timing import (
     Clock,
     CycleMonitor,
@@ -85,7 +86,7 @@ class ControllerResult:
     #: the frame path that ran: compiled (drive_hil.wire.fastlink) or python, and why
     engine: dict[str, str] = field(default_factory=dict)
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> ControllerSummary:
         return {
             "exit_reason": self.exit_reason,
             "why": self.why,

@@ -39,6 +39,7 @@ from drive_hil.emulator.load import LoadProfile
 from drive_hil.errors import Interrupted
 from drive_hil.faults import FaultReactions, PlantFaults, WireFaults
 from drive_hil.records import MemoryRecorder, RecordError, StreamRecorder
+from drive_hil.summaries import EmulatorSummary, SafeState
 from drive_hil.timing import (
     Clock,
     CycleMonitor,
@@ -104,7 +105,7 @@ class EmulatorResult:
     deadline_misses: int
     output_disabled_cycles: int
     voltage_saturated_cycles: int
-    safe_state: dict[str, Any]
+    safe_state: SafeState
     rx_counters: RxCounters
     e2e: dict[str, dict[str, int]]
     latency_ns: Durations
@@ -135,8 +136,8 @@ class EmulatorResult:
     #: the record that could not be written (a full disk), when that ended the run
     record_error: str | None = None
 
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
+    def summary(self) -> EmulatorSummary:
+        out: EmulatorSummary = {
             "exit_reason": self.exit_reason,
             "record_error": self.record_error,
             "mode": self.mode,
@@ -724,7 +725,7 @@ class EmulatorNode:
             for i, v in faults.injected.items():
                 injected[i] = injected.get(i, 0) + v
         safe_events = [e for e in self.events if e["event"] == "safe_state"]
-        safe = {"entered": bool(safe_events),
+        safe: SafeState = {"entered": bool(safe_events),
                 "at_s": safe_events[0]["at_s"] if safe_events else None,
                 "reason": safe_events[0]["reason"] if safe_events else None,
                 "fault": safe_events[0]["fault"] if safe_events else None,

@@ -9,7 +9,9 @@ the machine. Neither peer imports the other: both import this.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from drive_hil.config import limit, nonneg
 
 #: EstimateSet value (DBC value table) -> the ControllerEstimates signals it carries
 ESTIMATE_SETS: dict[str, tuple[str, ...]] = {"PMSM": ("R_s_hat", "Psi_m_hat", "T_L_hat")}
@@ -45,3 +47,51 @@ class PmsmParams:
             raise ValueError(f"PMSM parameter n_p must be a positive integer, got {self.n_p!r}")
         if not (math.isfinite(self.b) and self.b >= 0):
             raise ValueError(f"PMSM parameter b must be >= 0, got {self.b!r}")
+
+
+# ---- the PMSM's own settings: its keys of [controller], [controller.estimate], [criteria]
+
+@dataclass(frozen=True)
+class PmsmEstimateSettings:
+    """Seed 001's estimators (``[controller.estimate]``); each can be switched off alone."""
+
+    load: bool = False  # MRAS load torque (eqs. 13-15)
+    flux: bool = False  # psi_m from the current observer (eq. 20)
+    resistance: bool = False  # r_s from the current observer (eq. 21)
+    #: initial estimates (absent: the controller model's values; T_L: 0)
+    r_s0: float | None = None
+    psi_m0: float | None = None
+    t_load0: float = 0.0
+    #: MRAS PI gains on v' b (eq. 15); absent: the defaults of
+    #: drive_hil.controller.laws.pmsm_mras.MrasGains, with their reasoning
+    k_tp: float | None = field(default=None, metadata=nonneg())
+    k_ti: float | None = field(default=None, metadata=nonneg())
+    #: current observer pole shift and the PI gains of eqs. 20-21; absent: ObserverGains'
+    g: float | None = field(default=None, metadata=nonneg())
+    k_fp: float | None = field(default=None, metadata=nonneg())
+    k_fi: float | None = field(default=None, metadata=nonneg())
+    k_rp: float | None = field(default=None, metadata=nonneg())
+    k_ri: float | None = field(default=None, metadata=nonneg())
+
+
+@dataclass(frozen=True)
+class PmsmControllerSettings:
+    """The input-output linearizing controller's gains (``[controller]``)."""
+
+    #: outer linear law of seed 001 eq. 10: s^2 + k_w2 s + k_w1 (and k_id for i_d)
+    k_w1: float = field(default=10000.0, metadata=nonneg())
+    k_w2: float = field(default=140.0, metadata=nonneg())
+    #: integral of the speed error (removes the load's steady error until T_L is estimated)
+    k_w0: float = field(default=2.0e5, metadata=nonneg())
+    k_id: float = field(default=1000.0, metadata=nonneg())
+    #: integral of the i_d error (not in the paper; for periods well above 0.1 ms)
+    k_id0: float = field(default=0.0, metadata=nonneg())
+    estimate: PmsmEstimateSettings = field(default_factory=PmsmEstimateSettings)
+
+
+@dataclass(frozen=True)
+class PmsmCriteria:
+    """The PMSM's own pass criterion (``[criteria]``): the mean i_d error over the final
+    window, against ``reference.i_d_a``."""
+
+    i_d_final_error_a: float = field(default=0.05, metadata=limit(exclusive=True))

@@ -9,7 +9,9 @@ laws work on :class:`SrmModel`. Neither peer imports the other: both import this
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from drive_hil.config import choice, limit, nonneg, positive
 
 PHASE_SHIFT = 2.0 * math.pi / 3.0
 
@@ -98,3 +100,40 @@ class SrmModel:
 
     def dl(self, th_j: float) -> float:
         return self.n_r * self.c0 * self.c1 * math.sin(th_j)
+
+
+# ---- the SRM's own settings: its keys of [controller] and [criteria]
+
+@dataclass(frozen=True)
+class SrmControllerSettings:
+    """Seed 000's controller (``[controller]``): commutation, update law, current gain K_I
+    [1/s], speed-law bandwidths lambda_p, lambda_w [rad/s] (eq. 8), current command limit,
+    balanced overlap."""
+
+    commutator: str = field(default="simple", metadata=choice("simple", "balanced"))
+    update_law: str = field(default="known", metadata=choice(
+        "known", "lyapunov", "gradient", "normalized_gradient", "least_squares", "ls_forgetting"))
+    #: adaptive laws: the adaptation gain (absent: the law's default) and how wrong the
+    #: controller's model starts (0.2: r, J, B 20 % high, c0 20 % low, c1 10 % low)
+    adapt_gain: float | None = field(default=None, metadata=nonneg())
+    model_error: float = field(default=0.0, metadata={"min": -0.5, "max": 0.5})
+    #: adaptive laws: gain on the integral of the speed error added to eq. 21 [1/s^3]
+    #: (not in the seed: it removes the steady speed error that a model mismatch leaves
+    #: under load; 0 is the law as printed). Below K_a K_w for stability.
+    k_e0: float = field(default=0.0, metadata=nonneg())
+    #: ls_forgetting: the forgetting factor lambda of eq. 34 [1/s]
+    forgetting: float = field(default=0.5, metadata=nonneg())
+    k_i: float = field(default=2000.0, metadata=positive())
+    lambda_p: float = field(default=40.0, metadata=positive())
+    lambda_w: float = field(default=40.0, metadata=positive())
+    i_max: float = field(default=50.0, metadata=positive())
+    overlap_deg: float = field(default=60.0, metadata={"min": 1.0, "max": 60.0})
+
+
+@dataclass(frozen=True)
+class SrmCriteria:
+    """The SRM's own pass criterion (``[criteria]``): torque ripple at most (definition:
+    drive_hil/motors/srm.py torque_ripple) over a centred window of ``ripple_window_s``."""
+
+    torque_ripple: float = field(default=math.inf, metadata=limit(exclusive=True))
+    ripple_window_s: float = field(default=0.02, metadata=positive())

@@ -29,6 +29,9 @@ __all__ = ["MotorKind", "controller_node", "emulator_node", "get", "names", "reg
 
 _KINDS: dict[str, MotorKind] = {}
 _discovered = False
+#: the built-in kinds' modules, in the order names() lists them first (whichever of them
+#: another module happened to import first)
+_BUILTIN: list[str] = []
 
 
 def register(kind: MotorKind) -> MotorKind:
@@ -48,16 +51,19 @@ def _discover() -> None:
     if _discovered:
         return
     _discovered = True
-    for mod in pkgutil.iter_modules(__path__):
+    for mod in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         if mod.name != "base":
+            _BUILTIN.append(mod.name)
             importlib.import_module(f"{__name__}.{mod.name}")
     for ep in entry_points(group="drive_hil.motors"):
         ep.load()
 
 
 def names() -> tuple[str, ...]:
+    """The built-in kinds, then the others in the order they registered."""
     _discover()
-    return tuple(_KINDS)
+    builtin = [n for n in _BUILTIN if n in _KINDS]
+    return (*builtin, *(n for n in _KINDS if n not in builtin))
 
 
 def get(name: str) -> MotorKind:
@@ -65,7 +71,7 @@ def get(name: str) -> MotorKind:
     try:
         return _KINDS[name]
     except KeyError:
-        raise ConfigError(f"unknown motor kind {name!r}; known: {', '.join(_KINDS)}") from None
+        raise ConfigError(f"unknown motor kind {name!r}; known: {', '.join(names())}") from None
 
 
 def emulator_node(sc: Scenario, bus: can.BusABC | FrameLink, plant: Any = None,

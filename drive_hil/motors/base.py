@@ -48,6 +48,15 @@ def _no_check(sc: Scenario) -> None:
     return None
 
 
+def _no_measures(sc: Scenario, trace: Trace) -> dict[str, Any]:
+    return {}
+
+
+def _no_criteria(sc: Scenario, track: dict[str, Any],
+                 measures: dict[str, Any]) -> list[tuple[str, float | None, float]]:
+    return []
+
+
 @dataclass(frozen=True)
 class MotorKind:
     """One motor kind. ``plant(sc)`` builds the emulator's plant adapter
@@ -73,8 +82,19 @@ class MotorKind:
     voltage_series: tuple[str, ...] = ()
     #: the lower panel of speed.png: a trace series and its reference (or None: torque)
     speed_companion: tuple[str, str] | None = None
-    #: the torque-ripple criterion applies (seed 000's measure)
-    ripple: bool = False
+    #: the kind's own ``[controller]`` keys (its gains, laws, estimators): a dataclass
+    #: validated like ``table``; the controller finds it in ``sc.controller.settings``
+    controller_table: type | None = None
+    #: the kind's own ``[criteria]`` keys, in ``sc.criteria.settings``
+    criteria_table: type | None = None
+    #: report.json measures of the kind's own, from the trace (the SRM's torque_ripple)
+    measures: Callable[[Scenario, Trace], dict[str, Any]] = _no_measures
+    #: the kind's own pass criteria: (sc, tracking, measures) -> [(name, value, limit)];
+    #: those on the tracking come right after the speed's final error, the others last
+    tracking_criteria: Callable[[Scenario, dict[str, Any], dict[str, Any]],
+                                list[tuple[str, float | None, float]]] = _no_criteria
+    criteria: Callable[[Scenario, dict[str, Any], dict[str, Any]],
+                       list[tuple[str, float | None, float]]] = _no_criteria
     #: estimates.png: (sc, series, trace, out, plt) -> path, or None
     estimates_plot: Callable[..., Any] | None = None
     #: parameter_drift faults it takes: fault parameter -> parameter field (any other is a

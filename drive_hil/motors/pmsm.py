@@ -9,7 +9,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drive_hil.config import Scenario
-from drive_hil.models.pmsm import DRIFTABLE, PmsmParams
+from drive_hil.models.pmsm import (
+    DRIFTABLE,
+    PmsmControllerSettings,
+    PmsmCriteria,
+    PmsmParams,
+)
 from drive_hil.motors import register
 from drive_hil.motors.base import MotorKind, Series, Trace
 from drive_hil.trace import interp, last
@@ -26,7 +31,7 @@ def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
     the emulator received them; the truth is the emulator's. settle_time_s is the first time
     from which the estimate stays within 2 % of the truth (for T_L, of the final load).
     """
-    est = sc.controller.estimate
+    est = sc.controller.settings.estimate
     p = sc.plant_params()
     model = sc.controller_model()
     enabled = {"R_s": est.resistance, "psi_m": est.flux, "T_L": est.load}
@@ -100,6 +105,15 @@ if TYPE_CHECKING:  # mypy checks the factories named below against the nodes' Pr
     _plant: PlantFactory = PmsmAdapter
     _stage: StageFactory = PmsmStage
 
+def tracking_criteria(sc: Scenario, track: dict[str, Any],
+                      measured: dict[str, Any]) -> list[tuple[str, float | None, float]]:
+    """The mean i_d error over the final window (the field-oriented current's set point)."""
+    if "i_d_final_error_a" not in track:
+        return []
+    return [("i_d_final_error_a", track["i_d_final_error_a"],
+             sc.criteria.settings.i_d_final_error_a)]
+
+
 KIND = register(MotorKind(
     name="pmsm",
     description="permanent-magnet synchronous motor, seed 001 (input-output linearization, "
@@ -113,6 +127,9 @@ KIND = register(MotorKind(
     voltage_series=("u_d", "u_q"),
     speed_companion=("i_d", "i_d_a"),
     estimates_plot=estimates_plot,
+    controller_table=PmsmControllerSettings,
+    criteria_table=PmsmCriteria,
+    tracking_criteria=tracking_criteria,
     units={
         "r_s": ("R_s", "ohm", "stator resistance per phase"),
         "l_d": ("L_d", "H", "d-axis inductance"),

@@ -15,7 +15,7 @@ from drive_hil.controller.laws.pmsm_mras import (
     ObserverGains,
     error_matrix,
 )
-from drive_hil.models.pmsm import ESTIMATE_SETS
+from drive_hil.models.pmsm import ESTIMATE_SETS, PmsmControllerSettings
 from drive_hil.models.transforms import abc_to_dq, dq_to_abc
 from drive_hil.references import SpeedReference
 
@@ -29,7 +29,8 @@ class PmsmStage:
     estimate_sets = ESTIMATE_SETS
 
     def __init__(self, sc: Scenario) -> None:
-        c, est = sc.controller, sc.controller.estimate
+        c: PmsmControllerSettings = sc.controller.settings
+        est = c.estimate
         self.model = sc.controller_model()
         self.dt = dt = sc.run.control_period_s
         self.law = PmsmIolLaw(
@@ -40,7 +41,7 @@ class PmsmStage:
         )
         self.reference = SpeedReference(sc.reference)
         self.i_d_ref = sc.reference.i_d_a
-        advance = c.angle_advance_periods
+        advance = sc.controller.angle_advance_periods
         if advance is None:  # a command acts at once in lockstep, a period later in real time
             advance = 1.5 if sc.run.mode == "realtime" else 0.5
         self.advance = advance * dt

@@ -6,7 +6,7 @@ from __future__ import annotations
 from drive_hil.config import Scenario
 from drive_hil.controller.laws.srm import SrmControl, SrmGains
 from drive_hil.controller.laws.srm_adaptive import AdaptiveGains, SrmAdaptive
-from drive_hil.models.srm import ESTIMATE_SETS, SrmModel
+from drive_hil.models.srm import ESTIMATE_SETS, SrmControllerSettings, SrmModel
 from drive_hil.references import SpeedReference
 
 #: adaptation gains per SRM update law (relative rates, measured in docs/srm.md)
@@ -16,7 +16,7 @@ DEFAULT_GAIN = {"lyapunov": 1e-6, "gradient": 2.0, "normalized_gradient": 1e4,
 
 class SrmStage:
     def __init__(self, sc: Scenario) -> None:
-        c = sc.controller
+        c: SrmControllerSettings = sc.controller.settings
         self.dt = dt = sc.run.control_period_s
         # the controller knows the fundamental of the inductance (section 3.2), off by
         # controller.model_error where the adaptive laws are to find it
@@ -36,7 +36,7 @@ class SrmStage:
         self.publishes = isinstance(self.law, SrmAdaptive)
         self.estimate_sets = ESTIMATE_SETS if self.publishes else {}
         self.reference = SpeedReference(sc.reference)
-        advance = c.angle_advance_periods
+        advance = sc.controller.angle_advance_periods
         if advance is None:  # a command acts at once in lockstep, a period later in real time
             advance = 1.5 if sc.run.mode == "realtime" else 0.5
         self.advance = advance * dt
