@@ -86,16 +86,25 @@ def test_emulator_alone_reaches_safe_state_and_exits_nonzero(tmp_path: Path) -> 
 
 @needs_netns
 def test_killed_controller_leads_to_safe_state_and_a_clear_failure(tmp_path: Path) -> None:
-    """kill -9 of the controller mid-run: after run.peer_timeout_s of silence the emulator
-    latches PEER_LOST, run exits 1, and the frames and trace up to then are kept."""
+    """kill -9 of the controller mid-run, once the loop is seen running (the frame spool has
+    grown by 300 kB: an event, not a wall time): after run.peer_timeout_s of silence the
+    emulator latches PEER_LOST, run exits 1, and the frames and trace up to then are kept."""
     script = (
         "import os, signal, subprocess, sys, time, threading\n"
-        "from drive_hil import runner\n"
+        "from pathlib import Path\n"
         "orig = subprocess.Popen\n"
+        f"spool = Path({str(tmp_path)!r}) / 'frames.spool'\n"
+        "def kill_when_running(p):\n"
+        "    end = time.monotonic() + 120\n"
+        "    while time.monotonic() < end and p.poll() is None:\n"
+        "        if spool.exists() and spool.stat().st_size > 300_000:\n"
+        "            os.kill(p.pid, signal.SIGKILL)\n"
+        "            return\n"
+        "        time.sleep(0.01)\n"
         "def popen(cmd, *a, **k):\n"
         "    p = orig(cmd, *a, **k)\n"
         "    if 'controller' in cmd:\n"
-        "        threading.Timer(1.5, lambda: os.kill(p.pid, signal.SIGKILL)).start()\n"
+        "        threading.Thread(target=kill_when_running, args=(p,), daemon=True).start()\n"
         "    return p\n"
         "subprocess.Popen = popen\n"
         "from drive_hil.cli import main\n"

@@ -28,6 +28,15 @@ def _need(*tools: str) -> None:
         pytest.skip(f"missing: {', '.join(missing)}")
 
 
+def _emulator_frames(out: Path) -> int:
+    """Frames on the bus during the emulator's run, by its own counts (sent and received)."""
+    try:
+        emu = json.loads((out / "report.json").read_text())["emulator"]
+    except (OSError, ValueError, KeyError):
+        return 0
+    return int(emu["frames"]["tx"]) + int(emu["frames"]["rx"])
+
+
 @pytest.mark.timeout(900)
 def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
     _need("candump", "cansend", "cc", "make")
@@ -64,7 +73,17 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
             subprocess.run(["cansend", "vcan0", frame], check=True, timeout=10)
         emu_rc = emu.wait(timeout=800)
         ctrl_out, _ = ctrl.communicate(timeout=60)
-        time.sleep(0.5)
+        # candump may lag the run on a loaded host: it is stopped once its log holds the
+        # run's frames (the emulator's count), or has stopped growing for 20 s
+        want = _emulator_frames(out)
+        last, still_since = -1, time.monotonic()
+        while time.monotonic() - still_since < 20:
+            lines = log.read_text().count("\n")
+            if lines >= want:
+                break
+            if lines != last:
+                last, still_since = lines, time.monotonic()
+            time.sleep(0.2)
         dump.terminate()
         dump.wait(timeout=10)
     assert emu_rc == 0, (out / "report.json").read_text() if (out / "report.json").exists() else ""
