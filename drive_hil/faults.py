@@ -358,7 +358,10 @@ def fault_table(faults: tuple[FaultConfig, ...], emu: EmulatorSummary,
         key = str(i)
         injected = (int(emu.get("faults_injected", {}).get(key, 0))
                     + int(c.get("faults_injected", {}).get(key, 0)))
-        entry: dict[str, Any] = {"kind": f.kind, "target": f.target, "start_s": f.start_s,
+        # a plant fault acts on its own part (encoder, currents or plant), whatever the
+        # loose target it was given
+        target = PLANT_FAULTS.get(f.kind, f.target) if f.kind not in WIRE_FAULTS else f.target
+        entry: dict[str, Any] = {"kind": f.kind, "target": target, "start_s": f.start_s,
                                  "end_s": f.end_s if math.isfinite(f.end_s) else None,
                                  "injected": injected, "detected": None}
         reaction = (emu.get("fault_reactions") or {}).get(key)

@@ -3,6 +3,7 @@ plant faults, trips and a flood of bad frames are counted and end in a safe stat
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import time
 from typing import Any
@@ -112,6 +113,10 @@ def test_plant_faults_are_injected_and_change_the_run(kind: str, target: str,
     sc, e, c = run_pair(over, f"pf-{kind}")
     (entry,) = fault_table(sc.faults, e.summary(), c.summary())
     assert entry["injected"] > 0 and entry["detected"] is None
+    assert entry["target"] == target  # what it acts on, never "sensor" for the plant
+    loose = dataclasses.replace(sc.faults[0], target="sensor")  # the default, taken loosely
+    (loose_entry,) = fault_table((loose,), e.summary(), c.summary())
+    assert loose_entry["target"] == target
     _, clean, _ = run_pair(["run.duration_s=0.15"], f"pf-clean-{kind}")
     differs = any(abs(a - b) > 1e-9 for a, b in zip(e.trace["i_d"], clean.trace["i_d"],
                                                      strict=False))
