@@ -23,10 +23,11 @@ from typing import Any
 
 from drive_hil.errors import ConfigError
 from drive_hil.scenario import load_scenario, parse_override, resolve_scenario
+from drive_hil.wire.bus import parse_spec
 
 
 def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
-    grid = []
+    grid: list[tuple[str, list[str]]] = []
     for item in items:
         key, eq, values = item.partition("=")
         if not eq or not key or not values:
@@ -34,7 +35,16 @@ def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
         vals = [v.strip() for v in values.split(",") if v.strip()]
         if not vals:
             raise ConfigError(f"--grid {item!r} has no values")
-        grid.append((key.strip(), vals))
+        key = key.strip()
+        if any(k == key for k, _ in grid):
+            # two --grid of one key would collapse into one: runs lost without a word
+            raise ConfigError(f"--grid {key} is given twice; give its values once: "
+                              f"--grid {key}=v1,v2,...")
+        repeated = sorted({v for v in vals if vals.count(v) > 1})
+        if repeated:
+            raise ConfigError(f"--grid {item!r}: {', '.join(repeated)} given more than once "
+                              "(two runs would share one folder)")
+        grid.append((key, vals))
     return grid
 
 
@@ -97,6 +107,11 @@ def run_case(case: Case) -> dict[str, Any]:
         row["problem"] = (proc.stderr.strip().splitlines() or ["no report"])[-1]
         return row
     row["passed"] = bool(rep.get("passed"))
+    if not row["passed"]:  # a failed row says why: its first problems and failed criteria
+        failed = [c["name"] for c in rep.get("criteria", []) if not c.get("passed")]
+        row["problem"] = "; ".join(rep.get("problems", [])[:2]) or (
+            f"criteria failed: {', '.join(failed)}" if failed else "failed")
+        row["failed_criteria"] = ", ".join(failed)
     tr = rep.get("tracking") or {}
     row["speed_rms_error_rpm"] = tr.get("speed_rms_error_rpm")
     row["speed_final_error_rpm"] = tr.get("speed_final_error_rpm")
@@ -116,6 +131,12 @@ def plan(scenario: str, grid_items: list[str], sets: list[str], out: Path, bus: 
     keys = [k for k, _ in grid]
     combos = [dict(zip(keys, vals, strict=True))
               for vals in itertools.product(*(v for _, v in grid))]
+    parse_spec(bus)  # a bad bus is one line before any run starts
+    names = [run_name(c) for c in combos]
+    clash = sorted({n for n in names if names.count(n) > 1})
+    if clash:
+        raise ConfigError(f"--grid keys that end alike give runs one folder ({clash[0]}); "
+                          "sweep keys whose last parts differ")
     for combo in combos:
         over = [*sets, *(f"{k}={v}" for k, v in combo.items())]
         for o in over:

@@ -218,6 +218,44 @@ def test_sweep_json_is_the_summary_on_stdout(tmp_path: Path) -> None:
     assert len(csv_rows) == 3
 
 
+@pytest.mark.parametrize(("grid", "message"), [
+    (["run.seed=1,2", "run.seed=3"], "--grid run.seed is given twice"),
+    (["run.seed=1,1"], "1 given more than once"),
+    (["controller.k_w2=1,2", "plant.k_w2=1"], "give runs one folder"),
+])
+def test_a_sweep_that_would_lose_runs_is_refused_before_any_runs(
+        tmp_path: Path, grid: list[str], message: str) -> None:
+    args = [a for g in grid for a in ("--grid", g)]
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "sweep", "pmsm_known", *args,
+                        "--out", str(tmp_path / "sw")],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "sw").exists()
+
+
+def test_a_sweep_on_a_bad_bus_is_one_line_before_any_runs(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "sweep", "pmsm_known", "--grid",
+                        "run.seed=1,2", "--bus", "nope:x", "--out", str(tmp_path / "sw")],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and r.stderr.startswith("drive-hil: error: "), r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "sw").exists()
+
+
+@pytest.mark.netns
+@needs_netns
+def test_a_failed_sweep_row_says_why(tmp_path: Path) -> None:
+    r = subprocess.run([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid", "run.seed=1",
+                        "--set", "run.duration_s=0.05", "--set",
+                        "criteria.speed_final_error_rpm=1e-9", "--out", str(tmp_path / "sw"),
+                        "--json"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 1, r.stderr
+    (row,) = json.loads(r.stdout)["rows"]
+    assert row["passed"] is False
+    assert "speed_final_error_rpm" in row["failed_criteria"]
+    assert row["problem"].startswith("criteria failed: ") and "speed_final_error_rpm" in row[
+        "problem"]
+
+
 @pytest.mark.netns
 @needs_netns
 def test_sweep_shows_a_progress_bar_on_a_terminal(tmp_path: Path) -> None:
