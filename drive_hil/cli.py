@@ -164,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario file or packaged name (default: the shipped DBC as it is)")
     p.add_argument("-o", "--output", default=None, metavar="FILE",
                    help="write here (default: standard output)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario setting first (repeatable), e.g. "
+                        'run.frame_format="fd" or run.control_period_s=2e-4')
 
     p = sub.add_parser("doctor", help="what real time this host holds: timer and I/O floors",
                        description="Measure this host's timer floor (a bare absolute-deadline "
@@ -266,7 +269,9 @@ def _dbc(args: argparse.Namespace, argv: list[str]) -> int:
     from drive_hil.dbcout import write_dbc
     from drive_hil.scenario import load_scenario
 
-    sc = load_scenario(args.scenario) if args.scenario is not None else None
+    if args.sets and args.scenario is None:
+        raise HilError("dbc --set changes a scenario: name one with --scenario")
+    sc = load_scenario(args.scenario, args.sets) if args.scenario is not None else None
     sys.stdout.write(write_dbc(sc, args.output))
     return 0
 

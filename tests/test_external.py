@@ -57,6 +57,18 @@ def test_dbc_for_a_2_ms_scenario_says_2_ms_and_for_the_seed_0_plus_100_us(
             if "CycleTime" not in ln] == shipped
 
 
+def test_dbc_set_writes_the_fd_contract_of_a_scenario_variant(tmp_path: Path) -> None:
+    fd = _cli("dbc", "--scenario", "pmsm_seed", "--set", 'run.frame_format="fd"', "--set",
+              "run.control_period_s=2e-4", "-o", str(tmp_path / "v.dbc"))
+    assert fd.returncode == 0, fd.stderr
+    cyc = _cycles(tmp_path / "v.dbc")
+    assert cyc["SensorSample"] == (0, 200)  # the FD contract, at the variant's period
+    bad = _cli("dbc", "--scenario", "pmsm_seed", "--set", "run.nope=1")
+    assert bad.returncode == 2 and "unknown key nope in [run]" in bad.stderr
+    alone = _cli("dbc", "--set", "run.control_period_s=2e-4")
+    assert alone.returncode == 2 and "name one with --scenario" in alone.stderr
+
+
 def test_dbc_to_an_unwritable_place_is_one_line(tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("x")
     for scenario in (["--scenario", "pmsm_seed"], []):
