@@ -63,7 +63,12 @@ def dbc_for(sc: Scenario) -> str:
 def write_dbc(sc: Scenario | None, out: str | None) -> str:
     """The DBC (with ``sc``'s cycle times; None: the shipped classic DBC as it is), written
     to ``out``; returns the text when ``out`` is None, else ""."""
-    text = dbc_for(sc) if sc is not None else default_dbc_path().read_text()
+    if sc is None:
+        path = default_dbc_path()
+        load_database(path)  # a file that is not a DBC (DRIVE_HIL_DBC) is refused, not copied
+        text = path.read_text()
+    else:
+        text = dbc_for(sc)
     if out is None:
         return text
     try:

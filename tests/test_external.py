@@ -3,6 +3,7 @@ cycle times, the datasheet of a scenario (describe), evidence in failure reasons
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -67,6 +68,19 @@ def test_dbc_set_writes_the_fd_contract_of_a_scenario_variant(tmp_path: Path) ->
     assert bad.returncode == 2 and "unknown key nope in [run]" in bad.stderr
     alone = _cli("dbc", "--set", "run.control_period_s=2e-4")
     assert alone.returncode == 2 and "name one with --scenario" in alone.stderr
+
+
+def test_a_dbc_that_does_not_parse_is_refused_wherever_it_is_named(tmp_path: Path) -> None:
+    garbage = tmp_path / "garbage.dbc"
+    garbage.write_text("this is not a DBC\n\x00\x01")
+    env = {**os.environ, "DRIVE_HIL_DBC": str(garbage)}
+    for args in (["dbc"], ["dbc", "--scenario", "pmsm_seed"]):
+        r = subprocess.run([sys.executable, "-m", "drive_hil.cli", *args], capture_output=True,
+                           text=True, timeout=120, cwd=ROOT, env=env)
+        assert r.returncode == 2 and not r.stdout, (args, r.stdout[:200])
+        (line,) = r.stderr.strip().splitlines()
+        assert line.startswith(f"drive-hil: error: cannot load DBC {garbage}: "), line
+        assert line.split(": ", 3)[-1].strip()  # with its reason
 
 
 def test_dbc_to_an_unwritable_place_is_one_line(tmp_path: Path) -> None:
