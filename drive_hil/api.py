@@ -195,8 +195,8 @@ def run_in_process(scenario: str | Path | Scenario, *, overrides: Sequence[str] 
 
 def _report(sc: Scenario, bus: can.BusABC, emu: Any, ctrl: Any,
             out: str | Path | None) -> Report:
-    from drive_hil.report import build_report
-    from drive_hil.runner import REPORT_JSON, write_json
+    from drive_hil.report import build_report, verdict_first
+    from drive_hil.runner import REPORT_JSON, exit_status, write_json
 
     problems = ([f"rig: interrupted by {signal.Signals(emu.interrupted_by).name}"]
                 if emu.interrupted_by is not None else [])
@@ -209,8 +209,9 @@ def _report(sc: Scenario, bus: can.BusABC, emu: Any, ctrl: Any,
     data["ended_by"] = emu.exit_reason
     if emu.interrupted_by is not None:
         data["passed"] = False
+    data["exit_status"] = exit_status(data, emu.interrupted_by)
     data["in_process"] = True
-    report = Report(json.loads(Report(data).to_json(indent=None)))
+    report = Report(json.loads(Report(verdict_first(data)).to_json(indent=None)))
     if out is not None:
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)

@@ -269,6 +269,17 @@ def run_criteria(sc: Scenario, emu: EmulatorSummary, measured: dict[str, Any],
     return criteria
 
 
+#: the verdict, first in every report.json (full, emulator alone, interrupted, minimal)
+VERDICT_KEYS = ("passed", "ended_by", "exit_status", "failed_side", "problems", "not_judged")
+
+
+def verdict_first(report: dict[str, Any]) -> dict[str, Any]:
+    """The report with its verdict keys first, each present (None where a kind of report has
+    no value for it), the rest in their order."""
+    return ({k: report.get(k) for k in VERDICT_KEYS}
+            | {k: v for k, v in report.items() if k not in VERDICT_KEYS})
+
+
 #: how an emulator run ends by the rig's own failure
 RIG_ENDINGS = ("rig_overrun", "record_error")
 

@@ -99,9 +99,12 @@ def _finalize_keeping(out: Path, log_file: str,
 
 
 def _write_report(out: Path, report: dict[str, Any]) -> bool:
-    """report.json; False when not even it fits (a full disk), which the caller says."""
+    """report.json, its verdict first; False when not even it fits (a full disk), which the
+    caller says."""
+    from drive_hil.report import verdict_first
+
     try:
-        write_json(out / REPORT_JSON, clean(report))
+        write_json(out / REPORT_JSON, clean(verdict_first(report)))
     except RecordError:
         return False
     return True
@@ -662,7 +665,7 @@ def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
                         + (" (its frames and trace up to the end are kept)" if log_frames
                            else ""))
         return {"scenario": sc.name, "passed": False, "problems": problems,
-                "ended_by": ended_by or "emulator_failed", "processes": pids,
+                "ended_by": ended_by or "emulator_failed", "processes": pids, "cycles": None,
                 "log_frames": log_frames, "log_file": str(out / sc.run.log_file),
                 "record_error": disk}
     if emu.get("record_error"):  # it says why it exited 2

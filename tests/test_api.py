@@ -59,6 +59,10 @@ def test_the_report_object_is_typed_and_strict_json() -> None:
     assert "NaN" not in text and "Infinity" not in text
     assert Report.from_json(text) == rep
     assert rep["provenance"]["overrides"] == SHORT
+    from drive_hil.report import VERDICT_KEYS
+
+    assert tuple(rep.data)[:len(VERDICT_KEYS)] == VERDICT_KEYS  # the verdict first
+    assert rep["exit_status"] == 0 and rep["ended_by"] == "finished"
 
 
 def test_a_failing_run_is_a_report_not_an_exception() -> None:

@@ -173,6 +173,9 @@ def _one_disk_line(r: subprocess.CompletedProcess[str], names: str,
     assert "No space left on device" in line and "report in " in line
     assert line.endswith("out/report.json)"), line
     report: dict[str, Any] = json.loads((saved / "report.json").read_text())
+    from drive_hil.report import VERDICT_KEYS
+
+    assert tuple(report)[:len(VERDICT_KEYS)] == VERDICT_KEYS  # the verdict first
     return report
 
 
