@@ -134,7 +134,8 @@ class MotorConfig:
     :mod:`drive_hil.models`)."""
 
     kind: str = "pmsm"
-    params: Any = None
+    #: the kind's parameters, from its ``[motor.<kind>]`` table (not a key of its own)
+    params: Any = field(default=None, metadata={"internal": True})
 
 
 @dataclass(frozen=True)
