@@ -60,3 +60,39 @@ def test_i_d_follows_a_different_command() -> None:
     tr = tracking(sc, e.trace)
     assert tr["i_d_final_error_a"] < 0.05
     assert e.trace["i_d"][-1] == pytest.approx(-2.0, abs=0.05)
+
+
+def test_answers_to_queued_start_up_offers_are_counted_apart_not_as_stale() -> None:
+    """A controller that comes up after three offers of sample 0 are queued for it answers
+    each, as docs/protocol.md asks; the emulator takes the first, and counts the others as
+    start-up answers, not as stale commands."""
+    import threading
+    import time
+
+    import can
+
+    from drive_hil import motors
+    from drive_hil.scenario import load_scenario
+
+    sc = load_scenario("scenarios/pmsm_known.toml", ["run.duration_s=0.02"])
+    eb = can.Bus(interface="virtual", channel="startup-answers")
+    cb = can.Bus(interface="virtual", channel="startup-answers")
+    try:
+        controller = motors.controller_node(sc, cb)
+        emulator = motors.emulator_node(sc, eb)
+        out: dict[str, Any] = {}
+        t = threading.Thread(target=lambda: out.setdefault("e", emulator.run()))
+        t.start()
+        queue = cb.queue  # type: ignore[attr-defined]  # python-can's VirtualBus
+        end = time.monotonic() + 30
+        while queue.qsize() < 9 and time.monotonic() < end:  # 3 offers: status + 2 sensors
+            time.sleep(0.005)
+        c = controller.run()
+        t.join(timeout=60)
+    finally:
+        eb.shutdown()
+        cb.shutdown()
+    e = out["e"]
+    assert e.exit_reason == "finished" and c.exit_reason == "finished"
+    assert e.rx_counters.startup_answers >= 2
+    assert e.rx_counters.stale_command == 0

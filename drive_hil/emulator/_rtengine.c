@@ -484,7 +484,7 @@ static void take_command(Engine *e, double ts, const uint8_t *data, int n) {
     memcpy(e->newest_cmd, v, sizeof v);
     e->have_newest = 1;
   } else {
-    reject(e, R_STALE);
+    reject(e, answered == 0 ? R_STARTUP : R_STALE);
   }
 }
 
@@ -511,7 +511,7 @@ static int take_answer(Engine *e, double ts, const uint8_t *data, int n) {
     memcpy(e->newest_cmd, v, sizeof v);
     return 1;
   }
-  reject(e, d < 0 ? R_STALE : R_FUTURE);
+  reject(e, d > 0 ? R_FUTURE : e->k + d == 0 ? R_STARTUP : R_STALE);
   return 0;
 }
 

@@ -200,6 +200,8 @@ class PythonEngine:
                         counts["late"] += 1
                 if fresh:
                     newest, newest_cmd = answered, cmd
+                elif answered == 0:  # to a queued start-up offer: asked for, not stale
+                    node.rx.startup_answers += 1
                 else:
                     node.rx.stale_command += 1
             if spin_ns:
@@ -358,7 +360,7 @@ class PythonEngine:
 # ----------------------------------------------------------------------------- compiled
 
 _REASONS = ("wrong_length", "wrong_crc", "out_of_range", "e2e_sequence", "stale_command",
-            "future_command", "foreign_sender")
+            "future_command", "foreign_sender", "startup_answers")
 _COUNTS = ("used", "late", "disabled", "saturated", "misses", "emulator_misses")
 _LOADS = {"none": 0, "constant": 1, "step": 2, "random": 3}
 

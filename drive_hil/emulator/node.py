@@ -80,6 +80,9 @@ class RxCounters:
     e2e_sequence: int = 0
     stale_command: int = 0
     future_command: int = 0
+    #: further answers to sample 0, to the queued start-up offers that docs/protocol.md asks
+    #: a controller to answer: counted apart, never a rejection
+    startup_answers: int = 0
 
     @property
     def rejected(self) -> int:
@@ -556,10 +559,12 @@ class EmulatorNode:
             d = delta(int(values[i_seq]), seq)
             if d == 0:
                 return values
-            if d < 0:
-                self.rx.stale_command += 1
-            else:
+            if d > 0:
                 self.rx.future_command += 1
+            elif seq + d == 0:  # to a queued start-up offer: asked for, not stale
+                self.rx.startup_answers += 1
+            else:
+                self.rx.stale_command += 1
 
     def _handshake(self, x: tuple[float, ...]) -> tuple[tuple[float, ...] | None, int]:
         """Offer sample 0 every 20 ms until the controller answers it (either may start first)."""

@@ -43,10 +43,12 @@
 
 /* reject reasons counted here, in drive_hil.emulator.node.RxCounters' names */
 enum { R_WRONG_LENGTH = 0, R_WRONG_CRC, R_OUT_OF_RANGE, R_E2E_SEQUENCE, R_STALE, R_FUTURE,
-       R_FOREIGN_SENDER, R_COUNT };
+       R_FOREIGN_SENDER, R_STARTUP, R_COUNT };
+/* R_STARTUP: a further answer to sample 0, to the start-up offers the protocol asks a
+ * controller to answer; counted, never a rejection */
 static const char *REASON_NAMES[R_COUNT] = {"wrong_length", "wrong_crc", "out_of_range",
                                             "e2e_sequence", "stale_command", "future_command",
-                                            "foreign_sender"};
+                                            "foreign_sender", "startup_answers"};
 enum { E2E_OK = 0, E2E_REPEATED, E2E_OKSOMELOST, E2E_WRONGSEQUENCE, E2E_WRONGCRC,
        E2E_NONEWDATA, E2E_STATES };
 
