@@ -45,6 +45,9 @@ def add_parsers(sub: Any, epilog: str) -> None:
                    help="queuing jitter for --wcrt")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", default=None, help="write PNG plots and summary.md here")
+    p.add_argument("--strict", action="store_true",
+                   help="refuse a log that is cut short (exit 2) instead of analysing what it "
+                        "holds with a warning")
     p.add_argument("--fail-on", action="append", default=[], metavar="EXPR",
                    help="exit 1 when METRIC OP VALUE holds, e.g. deadline_misses>0, "
                         "bus_load>0.7, e2e_errors>0; repeatable. Metrics: "
@@ -171,6 +174,8 @@ def run_analyze(args: argparse.Namespace) -> int:
 
     thresholds = [parse_threshold(x) for x in args.fail_on]
     fr = read_log(args.log)
+    if fr.truncated is not None and args.strict:
+        raise ConfigError(f"{fr.truncated} (--strict)")
     if len(fr) == 0:
         raise ConfigError(f"{args.log}: the log holds no frames")
     # no --dbc: the FD wire contract for a log with FD frames, else the classic one
@@ -179,6 +184,9 @@ def run_analyze(args: argparse.Namespace) -> int:
     res = analyze(fr, db, args.bitrate, args.data_bitrate, args.cycle_tolerance,
                   args.deadline_us * 1e-6 if args.deadline_us else None, cyc)
     res["log"] = str(args.log)
+    res["truncated"] = fr.truncated
+    if fr.truncated is not None:
+        print(f"drive-hil: analyze: warning: {fr.truncated}", file=sys.stderr)
     if args.wcrt:
         _wcrt_of_log(res, fr, db, args, cyc)
     if args.out:

@@ -278,6 +278,25 @@ def test_a_corrupt_blf_is_one_line(tmp_path: Path) -> None:
         assert len(r.stderr.strip().splitlines()) == 1
 
 
+def test_a_blf_cut_in_half_is_analysed_with_a_warning_or_refused_with_strict(
+        tmp_path: Path) -> None:
+    good = _write(tmp_path / "good.blf", synthetic_frames(2000, late_every=0))
+    data = good.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[:len(data) // 2])
+    whole = json.loads(_cli("analyze", str(good), "--json").stdout)
+    assert whole["truncated"] is None
+    r = _cli("analyze", str(cut), "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert 0 < res["frames"] < whole["frames"]
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("drive-hil: analyze: warning: ") and "is cut short" in line
+    assert res["truncated"] and f"read {res['frames']} frames" in res["truncated"]
+    strict = _cli("analyze", str(cut), "--strict")
+    assert strict.returncode == 2 and "cut short" in strict.stderr and "(--strict)" in strict.stderr
+
+
 def test_the_partial_last_window_is_divided_by_its_own_length(tmp_path: Path) -> None:
     # 0.25 s of a constant 1 kHz frame stream: two full 100 ms windows and a half one, all
     # at the same load; a full-width divisor would show the half window at half the load

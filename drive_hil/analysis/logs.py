@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -21,6 +22,8 @@ class FrameArrays:
     dlc: np.ndarray  # int64 payload length in bytes
     data: np.ndarray  # (N, 64) uint8, zero padded
     special: np.ndarray  # bool: error or remote frame
+    #: why the file looks cut short (a BLF holding fewer bytes than its header says), or None
+    truncated: str | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -56,10 +59,25 @@ def read_log(path: str | Path) -> FrameArrays:
         if stop is not None:
             stop()
     n = len(t)
+    truncated = _blf_cut_short(reader, p, n)
     return FrameArrays(
         t=np.asarray(t, dtype=np.float64), id=np.asarray(ids, dtype=np.int64),
         extended=np.asarray(ext, dtype=bool), fd=np.asarray(fd, dtype=bool),
         brs=np.asarray(brs, dtype=bool), dlc=np.asarray(dlc, dtype=np.int64),
         data=np.frombuffer(bytes(payload), dtype=np.uint8).reshape(n, 64),
-        special=np.asarray(special, dtype=bool),
+        special=np.asarray(special, dtype=bool), truncated=truncated,
     )
+
+
+def _blf_cut_short(reader: Any, path: Path, frames: int) -> str | None:
+    """A BLF's header gives its size and object count when it was closed: a file that is
+    shorter was cut (a copy broken off, a full disk), and reads as a valid, shorter log."""
+    size = getattr(reader, "file_size", None)
+    if not isinstance(reader, can.BLFReader) or not size:
+        return None
+    actual = path.stat().st_size
+    if actual >= size:
+        return None
+    return (f"{path} is cut short: its header says {size} bytes and "
+            f"{getattr(reader, 'object_count', '?')} objects, the file has {actual} bytes; "
+            f"read {frames} frames, up to {100 * actual / size:.0f} % of it")
