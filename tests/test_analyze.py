@@ -271,11 +271,13 @@ def test_one_frame_gives_strict_json_and_an_empty_log_is_refused(tmp_path: Path)
 
 def test_a_corrupt_blf_is_one_line(tmp_path: Path) -> None:
     good = _write(tmp_path / "good.blf", synthetic_frames(50))
-    for name, data in (("garbage.blf", b"garbage"), ("cut.blf", good.read_bytes()[:200])):
+    for name, data in (("garbage.blf", b"garbage"), ("cut.blf", good.read_bytes()[:200]),
+                       ("doubled.blf", good.read_bytes() * 2)):
         (tmp_path / name).write_bytes(data)
         r = _cli("analyze", str(tmp_path / name))
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
-        assert len(r.stderr.strip().splitlines()) == 1
+        (line,) = r.stderr.strip().splitlines()
+        assert line.rsplit(": ", 1)[-1].strip(), line  # every error line has its reason
 
 
 def test_a_blf_cut_in_half_is_analysed_with_a_warning_or_refused_with_strict(

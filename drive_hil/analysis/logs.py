@@ -52,8 +52,10 @@ def read_log(path: str | Path) -> FrameArrays:
             dlc.append(n)
             special.append(m.is_error_frame or m.is_remote_frame)
             payload += bytes(m.data) + bytes(64 - n)
-    except Exception as exc:  # a truncated or foreign file: one clear line
-        raise ConfigError(f"cannot parse {p} as a CAN log: {exc}") from exc
+    except Exception as exc:  # a truncated or foreign file: one clear line, with a reason
+        raise ConfigError(f"cannot parse {p} as a CAN log: "
+                          f"{str(exc).strip() or type(exc).__name__ + ' (the reader says no more)'}"
+                          ) from exc
     finally:
         stop = getattr(reader, "stop", None)
         if stop is not None:
