@@ -48,6 +48,12 @@ def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
     return grid
 
 
+def _typed(combo: dict[str, str]) -> dict[str, Any]:
+    """Grid values as the scenario took them (TOML: 140 a number, true a boolean, simple a
+    string), for the summary's JSON and CSV."""
+    return {k: parse_override(f"{k}={v}")[1] for k, v in combo.items()}
+
+
 def run_name(combo: dict[str, str]) -> str:
     return "__".join(f"{k.split('.')[-1]}={v}" for k, v in combo.items()) or "base"
 
@@ -81,8 +87,8 @@ def run_case(case: Case) -> dict[str, Any]:
             scenario = str(run_dir / Path(case.scenario).name)
             Path(scenario).write_text(case.scenario_text)
         except OSError as exc:
-            return {"run": case.name, **case.combo, "exit_status": None, "passed": False,
-                    "problem": f"cannot write {run_dir}: {exc.strerror or exc}"}
+            return {"run": case.name, **_typed(case.combo), "exit_status": None,
+                    "passed": False, "problem": f"cannot write {run_dir}: {exc.strerror or exc}"}
     cmd = [sys.executable, "-P", "-m", "drive_hil.cli", "run", scenario, "--out", str(run_dir),
            "--no-plots", "--quiet", "--bus", case.bus]
     if case.bus.startswith("socketcan"):
@@ -95,10 +101,10 @@ def run_case(case: Case) -> dict[str, Any]:
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     except subprocess.TimeoutExpired:  # run's own wall timeout failed: a row, not a crash
-        return {"run": case.name, **case.combo, "exit_status": None, "passed": False,
+        return {"run": case.name, **_typed(case.combo), "exit_status": None, "passed": False,
                 "problem": "no end after 3600 s"}
     wall = time.monotonic() - t0
-    row: dict[str, Any] = {"run": case.name, **case.combo, "exit_status": proc.returncode,
+    row: dict[str, Any] = {"run": case.name, **_typed(case.combo), "exit_status": proc.returncode,
                            "wall_time_s": round(wall, 2)}
     try:
         rep = json.loads((run_dir / "report.json").read_text())

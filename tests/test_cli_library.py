@@ -213,6 +213,7 @@ def test_sweep_json_is_the_summary_on_stdout(tmp_path: Path) -> None:
     summary = json.loads(r.stdout)  # stdout holds the JSON and nothing else
     assert summary["runs"] == 2 and len(summary["rows"]) == 2
     assert [row["run"] for row in summary["rows"]] == ["k_w2=140", "k_w2=100"]  # grid order
+    assert [row["controller.k_w2"] for row in summary["rows"]] == [140, 100]  # TOML types
     assert summary["runs_passed"] == sum(row["passed"] for row in summary["rows"])
     csv_rows = (tmp_path / "sw" / "summary.csv").read_text().splitlines()
     assert len(csv_rows) == 3
