@@ -241,11 +241,17 @@ def _wcrt(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _sweep(args: argparse.Namespace, argv: list[str]) -> int:
-    from drive_hil.sweep import sweep
+    from drive_hil.sweep import SweepInterrupted, sweep
 
-    rows = sweep(args.scenario, args.grid, args.sets, args.jobs, Path(args.out), args.bus,
-                 args.lan, progress=sys.stderr.isatty() and not args.no_progress,
-                 scheduler=args.scheduler)
+    try:
+        rows = sweep(args.scenario, args.grid, args.sets, args.jobs, Path(args.out), args.bus,
+                     args.lan, progress=sys.stderr.isatty() and not args.no_progress,
+                     scheduler=args.scheduler)
+    except SweepInterrupted as stop:
+        ran = sum(1 for r in stop.rows if not str(r.get("problem", "")).startswith("not run"))
+        print(f"drive-hil: sweep interrupted: {ran}/{len(stop.rows)} runs done -> "
+              f"{Path(args.out) / 'summary.md'}", file=sys.stderr)
+        return 128 + stop.signum
     ok = sum(1 for r in rows if r.get("passed"))
     if args.json:
         print(dumps({"passed": ok == len(rows), "runs": len(rows), "runs_passed": ok,

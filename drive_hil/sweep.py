@@ -9,19 +9,21 @@ writes DIR/summary.csv and DIR/summary.md, one row per run.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import itertools
 import json
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from drive_hil.errors import ConfigError
+from drive_hil.errors import ConfigError, Interrupted
 from drive_hil.scenario import load_scenario, parse_override, resolve_scenario
 from drive_hil.wire.bus import parse_spec
 
@@ -46,6 +48,29 @@ def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
                               "(two runs would share one folder)")
         grid.append((key, vals))
     return grid
+
+
+#: the local pool's running `drive-hil run` processes: a stopped sweep passes its signal on
+_RUNNING: set[subprocess.Popen[str]] = set()
+_RUNNING_LOCK = threading.Lock()
+
+
+def _run_tracked(cmd: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
+    """``subprocess.run`` whose process a stopped sweep can signal."""
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True) as proc:
+        with _RUNNING_LOCK:
+            _RUNNING.add(proc)
+        try:
+            out, err = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            raise
+        finally:
+            with _RUNNING_LOCK:
+                _RUNNING.discard(proc)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
 
 
 def _typed(combo: dict[str, str]) -> dict[str, Any]:
@@ -99,7 +124,7 @@ def run_case(case: Case) -> dict[str, Any]:
         cmd.append("--lan")
     t0 = time.monotonic()
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        proc = _run_tracked(cmd, timeout=3600)
     except subprocess.TimeoutExpired:  # run's own wall timeout failed: a row, not a crash
         return {"run": case.name, **_typed(case.combo), "exit_status": None, "passed": False,
                 "problem": "no end after 3600 s"}
@@ -172,27 +197,60 @@ def sweep(scenario: str, grid_items: list[str], sets: list[str], jobs: int, out:
             cases = [dataclasses.replace(c, scenario_text=text) for c in cases]
         rows = run_on_dask(cases, scheduler, progress, run_case)
     else:
-        rows = run_local(cases, jobs, progress)
+        try:
+            rows = run_local(cases, jobs, progress)
+        except SweepInterrupted as stop:
+            write_summary(stop.rows, out)  # the summary so far, then exit 128 + n
+            raise
     write_summary(rows, out)
     return rows
 
 
 def run_local(cases: list[Case], jobs: int, progress: bool) -> list[dict[str, Any]]:
-    """The cases in a local thread pool of ``drive-hil run`` subprocesses."""
+    """The cases in a local thread pool of ``drive-hil run`` subprocesses. SIGINT or SIGTERM
+    stops it: queued runs are not started, running ones get the signal and end with their
+    records, and :class:`SweepInterrupted` carries the rows so far (the rest "not run")."""
     from tqdm import tqdm
+
+    from drive_hil.runner import interruptible
 
     rows: list[dict[str, Any] | None] = [None] * len(cases)
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool, \
             tqdm(total=len(cases), unit="run", disable=not progress, desc="sweep") as bar:
         futures = {pool.submit(run_case, c): c.index for c in cases}
         passed = 0
-        for fut in as_completed(futures):
-            row = fut.result()
-            rows[futures[fut]] = row  # rows in grid order, whatever order they finish in
-            passed += bool(row.get("passed"))
-            bar.update(1)
-            bar.set_postfix(passed=passed)
+        try:
+            with interruptible():
+                for fut in as_completed(futures):
+                    row = fut.result()
+                    rows[futures[fut]] = row  # in grid order, whatever order they finish in
+                    passed += bool(row.get("passed"))
+                    bar.update(1)
+                    bar.set_postfix(passed=passed)
+        except Interrupted as stop:
+            for fut in futures:
+                fut.cancel()  # the queued ones never start
+            with _RUNNING_LOCK:
+                for proc in _RUNNING:
+                    with contextlib.suppress(ProcessLookupError):
+                        proc.send_signal(stop.signum)
+            for fut, i in futures.items():  # the running ones end with their records
+                if not fut.cancelled():
+                    rows[i] = fut.result()
+            done = [r if r is not None else
+                    {"run": c.name, **_typed(c.combo), "exit_status": None, "passed": False,
+                     "problem": "not run: the sweep was interrupted"}
+                    for r, c in zip(rows, cases, strict=True)]
+            raise SweepInterrupted(stop.signum, done) from None
     return [r for r in rows if r is not None]
+
+
+class SweepInterrupted(Interrupted):
+    """A signal stopped the sweep; ``rows``: every case's row, run or not."""
+
+    def __init__(self, signum: int, rows: list[dict[str, Any]]) -> None:
+        super().__init__(signum)
+        self.rows = rows
 
 
 def write_summary(rows: list[dict[str, Any]], out: Path) -> None:

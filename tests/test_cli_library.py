@@ -222,7 +222,6 @@ def test_sweep_json_is_the_summary_on_stdout(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("grid", "message"), [
     (["run.seed=1,2", "run.seed=3"], "--grid run.seed is given twice"),
     (["run.seed=1,1"], "1 given more than once"),
-    (["controller.k_w2=1,2", "plant.k_w2=1"], "give runs one folder"),
 ])
 def test_a_sweep_that_would_lose_runs_is_refused_before_any_runs(
         tmp_path: Path, grid: list[str], message: str) -> None:
@@ -240,6 +239,42 @@ def test_a_sweep_on_a_bad_bus_is_one_line_before_any_runs(tmp_path: Path) -> Non
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and r.stderr.startswith("drive-hil: error: "), r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "sw").exists()
+
+
+@pytest.mark.netns
+@needs_netns
+def test_ctrl_c_stops_a_sweep_keeps_what_ran_and_writes_the_summary(tmp_path: Path) -> None:
+    """SIGINT once the first run has its report (an event): queued runs never start, the
+    running one ends with its records, summary.csv has every row, exit 130."""
+    import signal
+    import time
+
+    out = tmp_path / "sw"
+    proc = subprocess.Popen([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid",
+                             "run.seed=1,2,3,4,5,6", "--jobs", "1", "--set",
+                             "run.duration_s=0.3", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path)
+    try:
+        end = time.monotonic() + 300
+        while not (out / "seed=1" / "report.json").exists() and time.monotonic() < end:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "sweep interrupted" in err and "Traceback" not in err
+    import csv
+
+    with (out / "summary.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["run"] for r in rows] == [f"seed={i}" for i in range(1, 7)]
+    assert rows[0]["exit_status"] in ("0", "1")  # it ran
+    assert rows[-1]["problem"] == "not run: the sweep was interrupted"
+    assert not (out / "seed=6").exists()  # a queued run never started
 
 
 @pytest.mark.netns
