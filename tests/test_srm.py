@@ -327,3 +327,41 @@ def test_energy_balance_across_the_clamp() -> None:
     d_mag = srm.magnetic_coenergy_terms(y[:5], p) - e_mag0  # type: ignore[arg-type]
     assert e_in > 1.0
     assert abs(e_in - e_cu - w_mech - d_mag) < 1e-5 * e_in, (e_in, e_cu, w_mech, d_mag)
+
+
+def test_a_current_reaching_zero_inside_a_step_matches_the_exact_solution() -> None:
+    """Independent solution: rotor at theta = 0 (phase 1 unaligned, dL_1/dtheta = 0: no
+    torque, the rotor stays put) with phase 1 demagnetized at -200 V. Then L_1 is constant and
+    I_1(t) = -v/r + (I_0 + v/r) exp(-r t / L_1) down to its zero at t* = (L_1 / r)
+    ln(1 + I_0 r / v), and 0 after (the diode). A step across t* ends exactly at 0 (a rule
+    that held dI/dt at zero inside the RK4 stages left a positive current there); the steps
+    before it follow the exponential; both steppers agree."""
+    import math as m
+
+    p = srm.SrmParams()
+    v, i0 = 200.0, 12.0
+    l1 = srm.inductance(srm.phase_angle(0.0, 0, p.n_r), p)
+    t_star = l1 / p.r * m.log1p(i0 * p.r / v)
+    x0: srm.State = (i0, 0.0, 0.0, 0.0, 0.0)
+    u = (-v, -v, -v, 0.0)
+
+    def exact(t: float) -> float:
+        return max(0.0, -v / p.r + (i0 + v / p.r) * m.exp(-p.r * t / l1)) if t < t_star else 0.0
+
+    errors = []
+    # n steps to t*, then one step across it, t* at 0.4 or at 0.9 of that step
+    for n, frac in ((8, 0.4), (16, 0.9), (32, 0.9), (32, 0.4)):
+        dt = t_star / (n + frac)
+        for stepper in (srm.make_stepper(p, dt, 1),
+                        lambda x, uu, dt=dt: srm.step(x, uu, p, dt, 1)):
+            x = x0
+            for _ in range(n):
+                x = stepper(x, u)
+            errors.append(abs(x[0] - exact(n * dt)) / i0)
+            x = stepper(x, u)
+            assert x[0] == 0.0, x  # across the zero: exactly the diode's 0
+            assert x[1] == x[2] == 0.0 and x[3] == 0.0  # no torque, no creep
+    fast = errors[0::2]
+    assert fast == pytest.approx(errors[1::2], rel=1e-9, abs=1e-15)  # the two steppers agree
+    assert max(fast) < 1e-9, fast  # the exponential, to RK4's accuracy on it
+

@@ -104,13 +104,10 @@ static void srm_f(const Plant *p, double i1, double i2, double i3, double w, dou
     double c3 = c2 * c1 - s2 * s1, s3 = s2 * c1 + c2 * s1;
     double lj = p->pa0 - p->pa1 * c1 - p->pa2 * c2 - p->pa3 * c3;
     double dl = p->d1 * s1 + p->d2 * s2 + p->d3 * s3;
-    if (ik > 0.0) {
-      out[k] = (uk - p->r * ik - dl * w * ik) / lj;
-      te += 0.5 * ik * ik * dl;
-    } else {
-      double d = uk / lj;
-      out[k] = d > 0.0 ? d : 0.0;
-    }
+    /* the winding on the signed current inside a substep; the diodes: no torque from a
+     * negative current, and the substep's clamp at zero (srm_step) */
+    out[k] = (uk - p->r * ik - dl * w * ik) / lj;
+    if (ik > 0.0) te += 0.5 * ik * ik * dl;
   }
   out[3] = (te - p->b * w - u[3]) * p->ij;
 }

@@ -49,7 +49,14 @@ def torque(x: State, p: SrmParams) -> float:
 
 
 def derivatives(x: State, u: tuple[float, float, float, float], p: SrmParams) -> State:
-    """dx/dt for state (I_1, I_2, I_3, omega, theta) and input (u_1, u_2, u_3, T_L)."""
+    """dx/dt for state (I_1, I_2, I_3, omega, theta) and input (u_1, u_2, u_3, T_L).
+
+    The diodes: no negative current carries torque (max(I, 0) in T_e), and :func:`step`
+    clamps each current at zero at the end of every substep. Inside a substep the winding
+    equation runs on the signed current, its smooth extension through zero, so that a step in
+    which a current reaches zero is as accurate as any other (fourth order): a rule that held
+    dI/dt at zero inside the RK4 stages left up to |dI/dt| h / 6 of current where the exact
+    one is 0 (seed 000's plant, issue 25's measurement)."""
     w, th = x[OMEGA], x[THETA]
     di = []
     t_e = 0.0
@@ -57,18 +64,18 @@ def derivatives(x: State, u: tuple[float, float, float, float], p: SrmParams) ->
         thj = phase_angle(th, k, p.n_r)
         lj = inductance(thj, p)
         dl = d_inductance(thj, p)
-        ik = x[k] if x[k] > 0.0 else 0.0  # the diodes: no negative current
-        d = (u[k] - p.r * ik - dl * w * ik) / lj
-        di.append(0.0 if ik == 0.0 and d < 0.0 else d)  # blocked at zero
-        t_e += 0.5 * ik * ik * dl
+        ik = x[k]
+        di.append((u[k] - p.r * ik - dl * w * ik) / lj)
+        if ik > 0.0:  # the diodes: a negative current flows nowhere and makes no torque
+            t_e += 0.5 * ik * ik * dl
     dw = (t_e - p.b * w - u[3]) / p.j
     return di[0], di[1], di[2], dw, w
 
 
 def step(x: State, u: tuple[float, float, float, float], p: SrmParams, dt: float,
          substeps: int) -> State:
-    """RK4 substeps with the input held. The diode clamp acts inside :func:`derivatives`; the
-    result of a substep in which a current reached zero is clamped at zero too."""
+    """RK4 substeps with the input held; each substep's currents are clamped at zero (the
+    diodes), and :func:`derivatives` gives a negative current no torque."""
     h = dt / substeps
     f = derivatives
     for _ in range(substeps):
@@ -94,7 +101,7 @@ def magnetic_coenergy_terms(x: State, p: SrmParams) -> float:
 def make_stepper(p: SrmParams, dt: float, substeps: int) -> Callable[
     [State, tuple[float, float, float, float]], State
 ]:
-    """A fast ``step(x, u)``: the same RK4 with the diodes in the derivative as :func:`step`,
+    """A fast ``step(x, u)``: the same RK4 with the diodes as :func:`step`,
     parameters bound once and the derivative specialised to three phases (tests check it
     against step)."""
     h = dt / substeps
@@ -118,12 +125,9 @@ def make_stepper(p: SrmParams, dt: float, substeps: int) -> Callable[
             c3, s3 = c2 * c1 - s2 * s1, s2 * c1 + c2 * s1
             lj = a0 - a1 * c1 - a2 * c2 - a3 * c3
             dl = d1 * s1 + d2 * s2 + d3 * s3
-            if ik > 0.0:
-                out.append((uk - r * ik - dl * w * ik) / lj)
+            out.append((uk - r * ik - dl * w * ik) / lj)
+            if ik > 0.0:  # the diodes, as in derivatives(): no torque from a negative current
                 te += 0.5 * ik * ik * dl
-            else:  # the diodes, as in derivatives(): no negative current, blocked at zero
-                d = uk / lj
-                out.append(d if d > 0.0 else 0.0)
         return out[0], out[1], out[2], (te - b * w - tl) * ij
 
     def stepper(x: State, u: tuple[float, float, float, float]) -> State:
