@@ -183,12 +183,21 @@ def _node_loop() -> Any:
     return NODE.loop()
 
 
+#: listen before talk at least this long: a handshaking emulator offers every 20 ms
+LISTEN_MIN_S = 0.05
+
+
 def check_axis_free(sc: Scenario, spec: BusSpec, link: Any) -> None:
-    """Listen one and a half status periods for another emulator's EmulatorStatus on the
-    axis (it sends one every status period from power-up): heard, the run is refused."""
+    """Listen for another emulator on the axis, by any frame only an emulator sends there:
+    its EmulatorStatus (every status period from power-up, of simulated time in lockstep,
+    which can be far apart in wall time), its sensor frames (every period) and its start-up
+    offers (every 20 ms). Heard within 1.5 status periods (at least 50 ms), the run is
+    refused."""
     try:
-        status_id = Protocol(sc.run.axis, frame_format=sc.run.frame_format).status.frame_id
-        busy = heard(link, status_id, 1.5 * sc.run.status_period_s)
+        proto = Protocol(sc.run.axis, frame_format=sc.run.frame_format)
+        # what a controller of the axis hears: all sent by that axis's emulator only
+        busy = heard(link, proto.controller_rx_ids(),
+                     max(1.5 * sc.run.status_period_s, LISTEN_MIN_S))
     finally:
         link.close()
     if busy:

@@ -30,9 +30,16 @@ def drive_hil(out: Path, *sets: str, duration: float = 0.3, wall_timeout: float 
 
 
 def children_of(pid: int) -> list[int]:
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        out += [int(p) for p in (task / "children").read_text().split()]
+    out: list[int] = []
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:  # the process is gone
+        return out
+    for task in tasks:
+        try:
+            out += [int(p) for p in (task / "children").read_text().split()]
+        except OSError:  # a thread that ended between the listing and the read
+            continue
     return out
 
 

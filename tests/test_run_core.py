@@ -191,7 +191,9 @@ def test_a_disk_that_fills_during_the_run_gives_one_line_a_report_and_exit_2(
     assert rep["problems"][0].startswith(f"rig: cannot write {tmp_path / 'out'}")
     assert not any(p.startswith("controller:") for p in rep["problems"])  # not its fault
     emu = json.loads((out / "emulator.json").read_text())
-    assert 0 < emu["cycles"] < 50_000  # stopped early, its results kept
+    # stopped early, its results kept (the cycles the trace holds: the Python engine writes
+    # its trace in blocks of 512 rows, which may all have been refused)
+    assert emu["exit_reason"] == "record_error" and emu["cycles"] < 50_000
     if (out / "frames.blf").exists():  # a log is whole: every frame the spool took
         assert sum(1 for _ in can.BLFReader(str(out / "frames.blf"))) == rep["log_frames"] > 0
     else:

@@ -12,7 +12,7 @@ import select
 import socket
 import struct
 import time
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from typing import Any, Protocol
 
 import can
@@ -166,13 +166,18 @@ class SocketReceiver:
                 continue
 
 
-def heard(link: FrameLink, frame_id: int, window_s: float) -> bool:
-    """Whether a standard frame ``frame_id`` comes within ``window_s`` (listen before talk:
-    call it before this node sent anything, so that nothing heard is its own)."""
+def heard(link: FrameLink, frame_ids: Collection[int], window_s: float) -> bool:
+    """Whether a standard frame with one of ``frame_ids`` comes within ``window_s`` (listen
+    before talk: call it before this node sent anything, so that nothing heard is its own).
+    What queued while this process waited for the CPU is read too, after the window."""
+    ids = frozenset(frame_ids)
     deadline = time.monotonic() + window_s
     while (left := deadline - time.monotonic()) > 0:
         frame = link.recv(left)
-        if frame is not None and frame[1] == frame_id and not frame[3] & FOREIGN:
+        if frame is not None and frame[1] in ids and not frame[3] & FOREIGN:
+            return True
+    while (frame := link.recv(0.0)) is not None:  # the window is over: only what is queued
+        if frame[1] in ids and not frame[3] & FOREIGN:
             return True
     return False
 
