@@ -50,6 +50,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def pytest_collection_finish(session: pytest.Session) -> None:
     from . import vm_suite
 
+    # the Python-engine pass goes after the other host tests, beside the VM's wait
+    late = [i for i in session.items if i.name == "test_the_cross_process_files_pass_on_the_"
+            "python_engine"]
+    for item in late:
+        session.items.remove(item)
+        session.items.append(item)
     vm = [i for i in session.items if i.name == "test_socketcan_suite_in_vm"]
     worker = hasattr(session.config, "workerinput")  # under xdist the test starts its own
     if not vm or worker or vm_suite.not_needed() is not None or session.config.option.collectonly:

@@ -24,6 +24,8 @@ from drive_hil.wire.bus import socketcan_up
 
 ROOT = Path(__file__).resolve().parent.parent
 TIMEOUT_S = 1400
+#: the seed scenario, short: the speed settles by 0.2 s, the estimators need longer
+SHORT = "--set run.duration_s=0.2 --set criteria.estimate_rel_error=inf"
 #: makes the guest's command longer than a kernel command line can carry
 LONG_WORD = "x" * 3000
 
@@ -82,11 +84,13 @@ def start(base: Path | None = None) -> VmJob:
     script = (
         f"{sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
         f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {d / 'pt'} && "
+        # 0.2 s, the estimates unjudged: the emulated CPU is slow, and the estimators'
+        # convergence is the host's to test
         f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed.toml --bus auto --no-plots "
-        f"--out {out} && "
+        f"{SHORT} --out {out} && "
         # the CAN FD wire contract on real vcan (MTU 72)
         f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed_fd.toml "
-        f"--bus socketcan:vcan0 --no-plots --set run.duration_s=0.3 --out {out_fd} && "
+        f"--bus socketcan:vcan0 --no-plots {SHORT} --out {out_fd} && "
         # virtme passes its command on the kernel command line, which x86 cuts at 2048 bytes
         # (a long one used to hang the guest): drive-hil vm hands it over in a file
         f"printf %s {LONG_WORD} | wc -c"
