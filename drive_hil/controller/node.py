@@ -50,6 +50,7 @@ from drive_hil.wire.frames import (
     FrameLink,
     SentFrames,
     as_link,
+    returns_own_frames,
 )
 from drive_hil.wire.protocol import Protocol
 
@@ -172,7 +173,10 @@ class ControllerNode:
         self.answered: int | None = None  # the newest sample answered
         self.last_command: tuple[int, tuple[float, float, float], int] | None = None
         self.answers_repeated = 0
+        self.safe_state_code = int(self.proto.drive_state.SAFE_STATE)
         self.sent_frames = SentFrames()
+        #: own frames can come back through this link: told apart by what was sent
+        self.echoes = returns_own_frames(self.link)
         #: the process's check for a signal that came before the loop (drive_hil.signals)
         self.pending_signal: Any = None
         # the frame path in C where it is built: the sensor frames arrive checked and the
@@ -209,7 +213,8 @@ class ControllerNode:
         for nm, d in frames:
             fid = (self.proto.estimates.frame_id if nm == Protocol.ESTIMATES
                    else self.proto.codecs[nm].frame_id)
-            self.sent_frames.add(fid, d)
+            if self.echoes:
+                self.sent_frames.add(fid, d)
             self.link.send(fid, d)
 
     def _next(self, name: str) -> int:
@@ -481,6 +486,10 @@ class ControllerNode:
         self.k, self.last_seq = k, seq
         self.sim_time = k * self.dt
         self.pending = None
+        if self.emu_state == self.safe_state_code:
+            # the drive's outputs are off: the laws start afresh each sample instead of
+            # winding up, so that leaving the safe state (a reset) is bumpless
+            self.stage.reset()
         ia, ib, ic = self.i_currents
         u = self.stage.step(k, sample[self.i_angle] + self.angle_offset, sample[self.i_speed],
                             (currents[ia], currents[ib], currents[ic]))

@@ -60,6 +60,7 @@ from drive_hil.wire.frames import (
     FrameLink,
     SentFrames,
     as_link,
+    returns_own_frames,
 )
 from drive_hil.wire.protocol import Protocol, value_enum
 
@@ -258,6 +259,8 @@ class EmulatorNode:
                     for n in (p.COMMAND, p.ESTIMATES, p.REQUEST)}
         self.rx = RxCounters()
         self.sent_frames = SentFrames()
+        #: own frames can come back through this link: told apart by what was sent
+        self.echoes = returns_own_frames(self.link)
         self.rec = recorder if recorder is not None else MemoryRecorder(plant.trace_names)
         self.counters = dict.fromkeys(p.codecs, 0)
         self.tx = 0
@@ -334,7 +337,8 @@ class EmulatorNode:
         # stamped as it goes onto the bus (real time), or at its sample's simulated time
         self.rec.frame(self.sim_time if self.lockstep else self.clock.wall_s(), fid, data,
                        False)
-        self.sent_frames.add(fid, data)
+        if self.echoes:
+            self.sent_frames.add(fid, data)
         self.link.send(fid, data)
         self.tx += 1
 

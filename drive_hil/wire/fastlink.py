@@ -133,6 +133,10 @@ class CompiledLink:
                 rx.counts[status] += n
             rx.lost += lost
 
+    @property
+    def returns_own_frames(self) -> bool:
+        return bool(getattr(self.inner, "returns_own_frames", True))
+
     def set_filters(self, frame_ids: Iterable[int]) -> None:
         self._ids = frozenset(frame_ids)
         self.inner.set_filters(self._ids)

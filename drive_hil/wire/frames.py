@@ -18,7 +18,8 @@ from typing import Any, Protocol
 import can
 
 __all__ = ["FLAG_ERROR", "FLAG_EXTENDED", "FLAG_FD", "FLAG_REMOTE", "BusLink", "Frame",
-           "FrameLink", "SentFrames", "SocketReceiver", "as_link", "frame_of", "heard"]
+           "FrameLink", "SentFrames", "SocketReceiver", "as_link", "frame_of", "heard",
+           "returns_own_frames"]
 
 #: (timestamp [s], CAN ID, payload, flags)
 Frame = tuple[float, int, bytes, int]
@@ -49,6 +50,16 @@ class FrameLink(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def returns_own_frames(link: Any) -> bool:
+    """Whether a node's own frames can come back through ``link`` (python-can's
+    udp_multicast loops them back): a node then tells them from another sender's by what it
+    sent (:class:`SentFrames`). A lean link never returns them (it drops its own datagrams
+    byte for byte; a raw CAN socket does not receive its own frames), so that every frame
+    with a node's IDs is another sender's, even one identical to a frame it sent (two runs of
+    one lockstep scenario in step)."""
+    return bool(getattr(link, "returns_own_frames", True))
 
 
 def receive_filters(frame_ids: Iterable[int]) -> list[can.typechecking.CanFilter]:

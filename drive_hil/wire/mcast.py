@@ -135,6 +135,9 @@ def unpack_frame(datagram: bytes, timestamp: float) -> Frame | None:
 class McastLink:
     """A frame link on one multicast group and port (IPv4)."""
 
+    #: its own datagrams are dropped here, before decoding (frames.returns_own_frames)
+    returns_own_frames = False
+
     def __init__(self, group: str, port: int = DEFAULT_PORT, hop_limit: int = 1,
                  fd: bool = False, busy_poll_s: float = 0.0) -> None:
         self.group, self.port, self.fd = group, port, fd

@@ -40,6 +40,9 @@ _FD = struct.Struct("=IBB2x64s")  # struct canfd_frame, 72 bytes
 class SocketcanLink:
     """A frame link on one SocketCAN interface (vcan0, can0, ...)."""
 
+    #: a raw CAN socket does not receive its own frames (frames.returns_own_frames)
+    returns_own_frames = False
+
     def __init__(self, channel: str, fd: bool = False, busy_poll_s: float = 0.0) -> None:
         self.busy_poll_s = busy_poll_s
         if not hasattr(socket, "AF_CAN"):
