@@ -57,8 +57,7 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
         emu = subprocess.Popen(
             [sys.executable, "-m", "drive_hil.cli", "emulator", "scenarios/pmsm_seed.toml", "--bus",
              "socketcan:vcan0", "--out", str(out), "--report",
-             "--set", "criteria.estimate_rel_error=inf", "--set", "run.busy_poll_us=0",
-             "--set", "run.duration_s=0.2"],  # settled by then; the emulated CPU is slow
+             "--set", "criteria.estimate_rel_error=inf", "--set", "run.busy_poll_us=0"],
             cwd=ROOT)
         ctrl = subprocess.Popen([str(build / "c_controller"), "vcan0"],
                                 stdout=subprocess.PIPE, text=True)
