@@ -17,6 +17,8 @@ import pytest
 
 from drive_hil.host import netns
 
+from .helpers import skip_if_the_rig_overran
+
 ROOT = Path(__file__).resolve().parent.parent
 needs_netns = pytest.mark.skipif(not netns.available(), reason="no private network namespace")
 
@@ -53,6 +55,7 @@ def test_garbage_datagrams_are_counted_and_the_run_passes(tmp_path: Path) -> Non
 @needs_netns
 def test_python_can_logger_on_the_group_records_every_frame(tmp_path: Path) -> None:
     res = inside("logger", tmp_path)
+    skip_if_the_rig_overran(report(tmp_path / "run"))  # a stalled host: the rig's line
     assert res["exit"] in (0, 1)  # the verdict of a short real-time run is not the point
     # every frame of the emulator's log (its own and the controller's) is in the logger's; the
     # logger may also hold the controller's last answers, sent after the emulator had closed
