@@ -212,12 +212,16 @@ def startup_order(out: Path, first: str, gap_s: str) -> dict[str, object]:
 
 def two_runs(out: Path, second_after_first_runs: str = "") -> dict[str, object]:
     """Two runs in one namespace on one group and axis: started together, or the second once
-    the first is seen running."""
-    a = drive_hil(out / "a", duration=1.0)
+    the first is seen running. In that case the first is long (60 s simulated) and is stopped
+    with SIGINT once the second has ended, so that it surely runs while the second listens,
+    however fast or slow the host."""
+    a = drive_hil(out / "a", duration=60.0 if second_after_first_runs else 1.0)
     if second_after_first_runs:
         wait_running(out / "a", a)
     b = drive_hil(out / "b", duration=1.0)
     _, err_b = b.communicate(timeout=120)
+    if second_after_first_runs and a.poll() is None:
+        a.send_signal(signal.SIGINT)
     a.communicate(timeout=120)
     return {"exit": [a.returncode, b.returncode], "stderr_b": err_b.decode()[-2000:]}
 

@@ -132,10 +132,14 @@ def test_two_runs_on_one_group_name_the_second_sender(tmp_path: Path) -> None:
 @needs_netns
 def test_a_second_run_on_an_axis_in_use_refuses_and_the_first_goes_on(tmp_path: Path) -> None:
     res = inside("two_runs", tmp_path, "after")
-    assert res["exit"] == [0, 2], res
+    assert res["exit"] == [130, 2], res  # the first stopped by us once the second had ended
     (line,) = res["stderr_b"].strip().splitlines()
     assert "axis 0 of udp_multicast:239.74.163.2 is in use" in line
-    assert report(tmp_path / "a")["passed"] is True
+    first = report(tmp_path / "a")
+    # the first went on undisturbed until it was stopped: its only problems are the stop
+    assert first["ended_by"] == "interrupted" and first["cycles"] > 0
+    assert first["problems"] and all("interrupted" in p for p in first["problems"]), first[
+        "problems"]
 
 
 def _mount_ns_available() -> bool:
