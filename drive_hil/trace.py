@@ -105,15 +105,11 @@ class _ColumnReader:
         self._f.close()
 
 
-class NpzTrace:
-    """trace.npz read column by column, chunk by chunk: memory bounded by the chunk size."""
+class _FileTrace:
+    """What the file-backed sources share: their column names and row count."""
 
-    def __init__(self, path: str | Path, rows: int = CHUNK_ROWS) -> None:
-        self.path = Path(path)
-        self.rows = rows
-        with zipfile.ZipFile(self.path) as zf:
-            self._names = tuple(n[:-4] for n in zf.namelist() if n.endswith(".npy"))
-            self._size = _ColumnReader(zf, "t").size if "t" in self._names else 0
+    _names: tuple[str, ...]
+    _size: int
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -122,6 +118,17 @@ class NpzTrace:
     @property
     def size(self) -> int:
         return self._size
+
+
+class NpzTrace(_FileTrace):
+    """trace.npz read column by column, chunk by chunk: memory bounded by the chunk size."""
+
+    def __init__(self, path: str | Path, rows: int = CHUNK_ROWS) -> None:
+        self.path = Path(path)
+        self.rows = rows
+        with zipfile.ZipFile(self.path) as zf:
+            self._names = tuple(n[:-4] for n in zf.namelist() if n.endswith(".npy"))
+            self._size = _ColumnReader(zf, "t").size if "t" in self._names else 0
 
     def chunks(self, names: Sequence[str], rows: int | None = None,
                halo: int = 0) -> Iterator[Chunk]:
@@ -149,7 +156,7 @@ class NpzTrace:
                     r.close()
 
 
-class SpoolTrace:
+class SpoolTrace(_FileTrace):
     """The emulator's row spool read chunk by chunk: the report's trace where trace.npz could
     not be written (a full disk keeps the spool). A partly written last row is left out."""
 
@@ -161,14 +168,6 @@ class SpoolTrace:
             self._body = f.tell()
         self._width = 8 * len(self._names)
         self._size = (self.path.stat().st_size - self._body) // self._width
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return self._names
-
-    @property
-    def size(self) -> int:
-        return self._size
 
     def chunks(self, names: Sequence[str], rows: int | None = None,
                halo: int = 0) -> Iterator[Chunk]:
