@@ -47,7 +47,9 @@ def _common(p: argparse.ArgumentParser, out_default: str = "runs/latest") -> Non
                    help="allow udp_multicast frames onto the network (default: loopback only)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(analysis: bool = True) -> argparse.ArgumentParser:
+    """The parser; without ``analysis`` (a node process) it lacks analyze and wcrt, whose
+    modules a node does not need."""
     ap = _Parser(
         prog="drive-hil",
         description="Hardware-in-the-loop electric-drive emulator over CAN.",
@@ -184,9 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control rates to measure (default 1, 2, 5, 10, 20 kHz)")
     p.add_argument("--json", action="store_true", help="as JSON")
 
-    from drive_hil.analysis_cli import add_parsers
+    if analysis:
+        from drive_hil.analysis_cli import add_parsers
 
-    add_parsers(sub, EPILOG)
+        add_parsers(sub, EPILOG)
     for name, parser in sub.choices.items():
         parser.set_defaults(func=_doctor if name == "doctor" else COMMANDS[name])
     return ap
@@ -194,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
-    if args_list[:1] in (["emulator"], ["controller"]):  # a node: signals from its start
+    node = args_list[:1] in (["emulator"], ["controller"])
+    if node:  # a node: signals from its start
         import signal
 
         from drive_hil.signals import NODE, STOP_SIGNALS
@@ -205,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         # a node writes spool files, never a log: python-can's MF4 writer (asammdf, pandas:
         # most of a second of start-up) is kept out of the process before `import can`
         sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
-    ap = build_parser()
+    ap = build_parser(analysis=not node)
     args = ap.parse_args(args_list)
     try:
         return _dispatch(args, args_list)
@@ -324,6 +328,10 @@ def _scenario_command(args: argparse.Namespace, argv: list[str]) -> int:
         return runner.run_emulator_process(sc, spec, out, args.lan, args.progress, args.report)
     if args.command == "controller":
         return runner.run_controller_process(sc, spec, out, args.lan)
+    if Path(sc.run.log_file).suffix.lower() != ".mf4":
+        # python-can loads its MF4 writer (asammdf, pandas: half a second here, most of a
+        # minute in an emulated VM) with its other writers: only a run that writes MF4 needs it
+        sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
     if args.netns is not None and not spec.is_multicast:
         raise HilError(f"--netns is for udp_multicast; {spec} is not (socketcan needs no "
                        "namespace: candump it directly)")

@@ -35,9 +35,9 @@ GENERIC_CONVENTIONS = {
 
 
 def _signal(p: Protocol, message: str, name: str) -> dict[str, Any]:
-    s = p.db.get_message_by_name(message).get_signal_by_name(name)
-    return {"min": s.minimum, "max": s.maximum, "resolution": float(s.scale),
-            "unit": s.unit or ""}
+    s = p.signal(message, name)
+    return {"min": s["minimum"], "max": s["maximum"], "resolution": s["scale"],
+            "unit": s["unit"]}
 
 
 def datasheet(sc: Scenario) -> dict[str, Any]:

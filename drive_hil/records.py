@@ -19,7 +19,6 @@ import struct
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from drive_hil.errors import HilError
@@ -215,6 +214,8 @@ def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
     fpath = out / FRAMES_SPOOL
     if fpath.exists():
         size = fpath.stat().st_size // FRAME_DTYPE.itemsize
+        import can  # python-can's log writers: only in the process that writes the log
+
         try:
             # read, not mapped: mapped pages would stay in this process's resident set
             with open(fpath, "rb") as spool, can.Logger(str(out / log_file)) as logger:
@@ -251,6 +252,8 @@ def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
 
 
 def _log_rows(logger: Any, rows: np.ndarray, channel: int | str) -> int:
+    import can
+
     for r in rows:
         n = int(r["len"])
         fd = bool(r["flags"] & FD) or n > 8

@@ -92,7 +92,7 @@ def provenance(sc: Scenario) -> dict[str, Any]:
                     "encoder_resolution_rad": p.angle_resolution,
                     "angle": "mechanical, truncated to the last full count",
                     "current_resolution_a": float(
-                        p.currents.message.get_signal_by_name("Current_a").scale)},
+                        p.currents.signal("Current_a")["scale"])},
         "timing": {"mode": sc.run.mode, "frame_format": sc.run.frame_format,
                    "control_period_s": sc.run.control_period_s,
                    "status_period_s": sc.run.status_period_s, "substeps": sc.plant.substeps},

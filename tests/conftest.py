@@ -9,8 +9,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import weakref
 from pathlib import Path
+
+if os.environ.get("DRIVE_HIL_NO_MF4"):
+    # python-can imports its MF4 writer (asammdf, pandas) with the others: about 30 s of an
+    # emulated VM's start-up, for tests that write no MF4 (tests/vm_suite.py sets this)
+    sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
 
 import can
 import pytest

@@ -16,6 +16,11 @@ PROTOS = [Protocol(axis) for axis in range(MAX_AXES)]
 PLAIN = [m for m in DB.messages if not m.is_multiplexed()]
 
 
+def cantools_message(codec):  # type: ignore[no-untyped-def]
+    """cantools' own view of a codec's message: the independent codec to agree with."""
+    return DB.get_message_by_name(codec.name)
+
+
 def test_dbc_loads_strict_and_has_the_contract_messages() -> None:
     names = {m.name for m in DB.messages}
     assert {"EncoderSample", "PhaseCurrents", "VoltageCommand", "EmulatorStatus"} <= names
@@ -69,9 +74,9 @@ def test_round_trip_at_boundaries(name: str, pick) -> None:  # type: ignore[no-u
     assert status == "ok" and decoded is not None
     assert decoded[codec.counter_index] == 14
     ours = codec.decode_dict(data)
-    theirs = codec.message.decode(bytes(data), decode_choices=False)
+    theirs = cantools_message(codec).decode(bytes(data), decode_choices=False)
     for n, v in zip(codec.payload_signals, values, strict=True):
-        sig = codec.message.get_signal_by_name(n)
+        sig = cantools_message(codec).get_signal_by_name(n)
         assert ours[n] == pytest.approx(v, abs=sig.scale / 2 + 1e-12)
         assert theirs[n] == pytest.approx(ours[n], abs=1e-9)
 
@@ -94,7 +99,7 @@ def test_out_of_range_values_are_refused_on_encode(name: str) -> None:
 def test_compiled_decoder_equals_cantools(payload: bytes, msg_index: int) -> None:
     codec = PROTOS[1].by_id[PLAIN[msg_index].frame_id | 1]
     ours = codec.decode_dict(payload)
-    theirs = codec.message.decode(payload, decode_choices=False, scaling=True)
+    theirs = cantools_message(codec).decode(payload, decode_choices=False, scaling=True)
     for n in codec.signal_names:
         assert ours[n] == pytest.approx(theirs[n], abs=1e-9), n
 
@@ -105,14 +110,14 @@ def test_compiled_encoder_equals_cantools(data, msg_index: int) -> None:  # type
     codec = PROTOS[0].by_id[PLAIN[msg_index].frame_id]
     values = {}
     for n in codec.payload_signals:
-        sig = codec.message.get_signal_by_name(n)
+        sig = cantools_message(codec).get_signal_by_name(n)
         raw_lo, raw_hi = (round((codec.limits[n][0] - sig.offset) / sig.scale),
                           round((codec.limits[n][1] - sig.offset) / sig.scale))
         values[n] = data.draw(st.integers(raw_lo, raw_hi)) * sig.scale + sig.offset
     counter = data.draw(st.integers(0, COUNTER_MODULO - 1))
     ours = codec.pack_dict(counter, values)
-    theirs = bytearray(codec.message.encode({**values, "E2E_Counter": counter, "E2E_CRC": 0},
-                                            strict=False))
+    theirs = bytearray(cantools_message(codec).encode(
+        {**values, "E2E_Counter": counter, "E2E_CRC": 0}, strict=False))
     assert ours[1:] == theirs[1:]
     assert crc_ok(ours, codec.frame_id)
 
@@ -219,3 +224,45 @@ def test_the_wire_is_written_by_name_when_a_dbc_moves_its_signals(tmp_path) -> N
 
     with pytest.raises(SignalRangeError, match=r"RotorAngle = -12\.3"):
         new.encoder.pack(5, *[signals[n] for n in old.encoder.payload_signals])
+
+
+MUX_SETS = sorted(PROTOS[0].estimates.frames)
+
+
+@settings(max_examples=200)
+@given(data=st.data(), mux=st.sampled_from(MUX_SETS), axis=st.integers(0, MAX_AXES - 1))
+def test_multiplexed_codec_equals_cantools_both_ways(data, mux: int, axis: int) -> None:  # type: ignore[no-untyped-def]
+    codec = PROTOS[axis].estimates
+    msg = cantools_message(codec)
+    values = {}
+    for lay in codec.frames[mux]:
+        if lay.name in ("E2E_CRC", "E2E_Counter", codec.mux_name):
+            continue
+        raw_lo, raw_hi = (round((lay.minimum - lay.offset) / lay.scale),
+                          round((lay.maximum - lay.offset) / lay.scale))
+        v = data.draw(st.integers(raw_lo, raw_hi)) * lay.scale + lay.offset
+        values[lay.name] = min(max(v, lay.minimum), lay.maximum)  # 65535 * 1e-5 > 0.65535
+    counter = data.draw(st.integers(0, COUNTER_MODULO - 1))
+    ours = codec.pack(counter, mux, values)
+    theirs = bytearray(msg.encode({**values, "E2E_Counter": counter, "E2E_CRC": 0,
+                                   codec.mux_name: mux}, strict=True))
+    assert ours[1:] == theirs[1:]
+    status, decoded = codec.check(ours)
+    assert status == "ok" and decoded is not None
+    assert decoded == pytest.approx(msg.decode(bytes(ours), decode_choices=False), abs=1e-12)
+    assert list(decoded) == list(msg.decode(bytes(ours), decode_choices=False))
+
+
+def test_a_multiplexed_frame_needs_exactly_its_signals_and_a_known_set() -> None:
+    codec = PROTOS[0].estimates
+    with pytest.raises(KeyError):
+        codec.pack(0, 0, {"R_s_hat": 1.0, "Psi_m_hat": 0.2})
+    with pytest.raises(KeyError):
+        codec.pack(0, 0, {"R_s_hat": 1.0, "Psi_m_hat": 0.2, "T_L_hat": 0.0, "J_hat": 0.1})
+    with pytest.raises(SignalRangeError):
+        codec.pack(0, 15, {})
+    data = bytearray(codec.pack(0, 0, {"R_s_hat": 1.0, "Psi_m_hat": 0.2, "T_L_hat": 0.0}))
+    data[1] = (data[1] & 0x0F) | 0xF0  # EstimateSet 15: no such set in the DBC
+    from drive_hil.wire.e2e import protect
+    protect(data, codec.frame_id)
+    assert codec.check(bytes(data)) == ("out_of_range", None)

@@ -82,7 +82,7 @@ def start(base: Path | None = None) -> VmJob:
     d = Path(tempfile.mkdtemp(prefix="drive-hil-vm-suite-", dir=base))
     out, out_fd = d / "vmrun", d / "vmrun_fd"
     script = (
-        f"{sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
+        f"DRIVE_HIL_NO_MF4=1 {sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
         f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {d / 'pt'} && "
         # 0.2 s, the estimates unjudged: the emulated CPU is slow, and the estimators'
         # convergence is the host's to test

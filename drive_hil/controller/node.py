@@ -21,9 +21,7 @@ import gc
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
-
-import can
+from typing import TYPE_CHECKING, Any
 
 from drive_hil.config import Scenario
 from drive_hil.controller.stages import ControlStage
@@ -53,6 +51,9 @@ from drive_hil.wire.frames import (
     returns_own_frames,
 )
 from drive_hil.wire.protocol import Protocol
+
+if TYPE_CHECKING:  # python-can only where a python-can bus is used: not in a node process
+    import can
 
 ZERO = (0.0, 0.0, 0.0)
 

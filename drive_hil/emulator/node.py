@@ -28,9 +28,8 @@ import gc
 import signal
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import can
 import numpy as np
 
 from drive_hil.config import Scenario
@@ -63,6 +62,9 @@ from drive_hil.wire.frames import (
     returns_own_frames,
 )
 from drive_hil.wire.protocol import Protocol, value_enum
+
+if TYPE_CHECKING:  # python-can only where a python-can bus is used: not in a node process
+    import can
 
 
 @dataclass

@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
-from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any
-
-import can
 
 from drive_hil.config import Scenario
 from drive_hil.errors import ConfigError
@@ -21,6 +18,8 @@ from drive_hil.motors.base import MotorKind, table_of
 from drive_hil.wire.frames import FrameLink
 
 if TYPE_CHECKING:
+    import can
+
     from drive_hil.controller.node import ControllerNode
     from drive_hil.emulator.node import EmulatorNode
 
@@ -29,6 +28,7 @@ __all__ = ["MotorKind", "controller_node", "emulator_node", "get", "names", "reg
 
 _KINDS: dict[str, MotorKind] = {}
 _discovered = False
+_plugins_loaded = False
 #: the built-in kinds' modules, in the order names() lists them first (whichever of them
 #: another module happened to import first)
 _BUILTIN: list[str] = []
@@ -46,17 +46,22 @@ def unregister(name: str) -> None:
     _KINDS.pop(name, None)
 
 
-def _discover() -> None:
-    global _discovered
-    if _discovered:
-        return
-    _discovered = True
-    for mod in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
-        if mod.name != "base":
-            _BUILTIN.append(mod.name)
-            importlib.import_module(f"{__name__}.{mod.name}")
-    for ep in entry_points(group="drive_hil.motors"):
-        ep.load()
+def _discover(plugins: bool = True) -> None:
+    """Register the built-in kinds, and with ``plugins`` those of other packages (entry
+    points ``drive_hil.motors``: importlib.metadata, read only when a name needs them)."""
+    global _discovered, _plugins_loaded
+    if not _discovered:
+        _discovered = True
+        for mod in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+            if mod.name != "base":
+                _BUILTIN.append(mod.name)
+                importlib.import_module(f"{__name__}.{mod.name}")
+    if plugins and not _plugins_loaded:
+        _plugins_loaded = True
+        from importlib.metadata import entry_points
+
+        for ep in entry_points(group="drive_hil.motors"):
+            ep.load()
 
 
 def names() -> tuple[str, ...]:
@@ -67,7 +72,9 @@ def names() -> tuple[str, ...]:
 
 
 def get(name: str) -> MotorKind:
-    _discover()
+    _discover(plugins=False)
+    if name not in _KINDS:
+        _discover()
     try:
         return _KINDS[name]
     except KeyError:

@@ -19,15 +19,25 @@ import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import can
+from typing import TYPE_CHECKING, Any
 
 from drive_hil.errors import BusSpecError, LeakRefused, did_you_mean
 from drive_hil.wire.frames import BusLink, FrameLink, receive_filters
 from drive_hil.wire.mcast import DEFAULT_PORT as DEFAULT_MULTICAST_PORT
 from drive_hil.wire.mcast import McastLink
 from drive_hil.wire.socketcan import SocketcanLink
+
+if TYPE_CHECKING:  # python-can only where a python-can bus is used: not in a node process
+    import can
+
+#: the interfaces drive-hil's own frame links carry (python-can's others go through it)
+LEAN_INTERFACES = ("socketcan", "udp_multicast")
+
+
+def _python_can_interfaces() -> frozenset[str]:
+    import can
+
+    return frozenset(can.VALID_INTERFACES)
 
 __all__ = [
     "DEFAULT_MULTICAST_GROUP",
@@ -83,10 +93,10 @@ def parse_spec(spec: str) -> BusSpec:
             f"bad bus spec {spec!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0, "
             f"udp_multicast:{DEFAULT_MULTICAST_GROUP}, virtual:hil, or 'auto'"
         )
-    if interface not in can.VALID_INTERFACES:
+    if interface not in LEAN_INTERFACES and interface not in _python_can_interfaces():
         raise BusSpecError(
             f"unknown python-can interface {interface!r} in {spec!r}; known: "
-            + ", ".join(sorted(can.VALID_INTERFACES))
+            + ", ".join(sorted(_python_can_interfaces()))
         )
     options: dict[str, Any] = {}
     for opt in opts:
@@ -112,7 +122,7 @@ def _check_options(interface: str, options: dict[str, Any], spec: str) -> None:
     silently ignored."""
     if not options:
         return
-    lean = interface in ("socketcan", "udp_multicast") and options.get("link") != "python-can"
+    lean = interface in LEAN_INTERFACES and options.get("link") != "python-can"
     known = set(LINK_OPTIONS) if lean else (bus_options(interface) or set()) | set(LINK_OPTIONS)
     if not lean and bus_options(interface) is None:
         return  # the backend does not import here: python-can will judge
@@ -227,6 +237,8 @@ def bus_options(interface: str) -> set[str] | None:
     """The keyword options python-can's ``interface`` takes, or None where they cannot be
     read (its module does not import here). An option outside them would be ignored."""
     try:
+        import can
+
         module, cls_name = can.interfaces.BACKENDS[interface]
         cls = getattr(importlib.import_module(module), cls_name)
         params = inspect.signature(cls.__init__).parameters
@@ -254,6 +266,8 @@ def open_bus(spec: str | BusSpec, *, lan: bool = False, **extra: Any) -> can.Bus
             f"socketcan interface {bs.channel} is not available or not up on this kernel "
             "(see `drive-hil vcan up`, or use --bus auto / udp_multicast)"
         )
+    import can
+
     try:
         return can.Bus(interface=bs.interface, channel=bs.channel, **kwargs)
     except (can.CanError, OSError, ImportError, TypeError, ValueError) as exc:
@@ -291,7 +305,7 @@ def open_link(spec: str | BusSpec, *, lan: bool = False, axis: int = 0,
     elif port is not None:
         opts["port"] = port
     link: FrameLink
-    if kind == "lean" and bs.interface in ("socketcan", "udp_multicast"):
+    if kind == "lean" and bs.interface in LEAN_INTERFACES:
         unknown = sorted(set(opts) - {"hop_limit"})
         if unknown:
             raise BusSpecError(f"unknown bus option {', '.join(unknown)} for {bs.interface} "

@@ -11,11 +11,13 @@ import contextlib
 import select
 import socket
 import struct
+import sys
 import time
 from collections.abc import Collection, Iterable
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
-import can
+if TYPE_CHECKING:  # python-can only where a python-can bus is used: not in a node process
+    import can
 
 __all__ = ["FLAG_ERROR", "FLAG_EXTENDED", "FLAG_FD", "FLAG_REMOTE", "BusLink", "Frame",
            "FrameLink", "SentFrames", "SocketReceiver", "as_link", "frame_of", "heard",
@@ -74,21 +76,25 @@ class BusLink:
     ``bad_frames`` and skipped, never fatal."""
 
     def __init__(self, bus: can.BusABC, fd: bool = False) -> None:
+        import can  # a python-can bus is given: python-can is loaded already
+
+        self._message = can.Message
+        self._operation_error = can.CanOperationError
         self.bus = bus
         self.fd = fd
         self.bad_frames = 0
 
     def send(self, can_id: int, data: bytes) -> None:
         fd = self.fd and len(data) > 8
-        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
-                                  is_fd=fd, bitrate_switch=fd))
+        self.bus.send(self._message(arbitration_id=can_id, data=data, is_extended_id=False,
+                                    is_fd=fd, bitrate_switch=fd))
 
     def recv(self, timeout: float | None) -> Frame | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
                 msg = self.bus.recv(timeout=timeout)
-            except can.CanOperationError:
+            except self._operation_error:
                 self.bad_frames += 1
                 if deadline is not None:
                     timeout = max(0.0, deadline - time.monotonic())
@@ -204,7 +210,10 @@ def frame_of(msg: can.Message) -> Frame:
 def as_link(bus: can.BusABC | FrameLink, fd: bool = False) -> FrameLink:
     """A python-can bus wrapped in a :class:`BusLink` (``fd``: frames longer than 8 bytes
     go out as CAN FD frames with bit rate switching); a frame link as it is."""
-    return BusLink(bus, fd=fd) if isinstance(bus, can.BusABC) else bus
+    can = sys.modules.get("can")  # not loaded: nothing here can be a python-can bus
+    if can is not None and isinstance(bus, can.BusABC):
+        return BusLink(bus, fd=fd)
+    return cast("FrameLink", bus)
 
 
 class SentFrames:

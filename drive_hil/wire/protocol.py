@@ -19,13 +19,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any, ClassVar
-
-import cantools
-from cantools.database.can import Message
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from drive_hil.errors import ConfigError, SignalRangeError
 from drive_hil.wire.e2e import crc_ok, protect
+from drive_hil.wire.layout import DbcLayout, MessageLayout, SignalLayout, load_layout
+
+if TYPE_CHECKING:  # the nodes run on the compiled layout and never import cantools
+    import cantools
+    from cantools.database.can import Message
 
 __all__ = [
     "AXIS_BITS",
@@ -62,6 +64,8 @@ def default_dbc_path(frame_format: str = "classic") -> Path:
 
 @cache
 def _load_cached(path: str) -> cantools.database.can.Database:
+    import cantools
+
     db = cantools.database.load_file(path, strict=True)
     if not isinstance(db, cantools.database.can.Database):
         raise ConfigError(f"{path} is not a CAN database")
@@ -70,6 +74,8 @@ def _load_cached(path: str) -> cantools.database.can.Database:
 
 def load_database(path: str | Path | None = None,
                   frame_format: str = "classic") -> cantools.database.can.Database:
+    """The DBC as a cantools database (the analysis tools' view; the nodes use
+    :func:`dbc_layout`)."""
     p = Path(path) if path is not None else default_dbc_path(frame_format)
     if not p.is_file():
         raise ConfigError(f"DBC file not found: {p}")
@@ -78,6 +84,11 @@ def load_database(path: str | Path | None = None,
     except Exception as exc:  # cantools raises several types for a bad file
         raise ConfigError(f"cannot load DBC {p}: {exc}") from exc
     return db
+
+
+def dbc_layout(path: str | Path | None = None, frame_format: str = "classic") -> DbcLayout:
+    """The DBC compiled to plain data (:mod:`drive_hil.wire.layout`)."""
+    return load_layout(Path(path) if path is not None else default_dbc_path(frame_format))
 
 
 def cycle_time_s(message: Message) -> float | None:
@@ -104,23 +115,34 @@ class _SignalLayout:
     maximum: float
 
 
-def _layouts(message: Message) -> list[_SignalLayout]:
-    out = []
-    for s in message.signals:
-        if s.byte_order != "little_endian" or s.is_float or s.is_multiplexer or s.multiplexer_ids:
-            raise ConfigError(
-                f"{message.name}.{s.name}: the compiled codec handles plain little-endian "
-                "integer signals only"
-            )
-        raw_lo = -(1 << (s.length - 1)) if s.is_signed else 0
-        raw_hi = (1 << (s.length - 1)) - 1 if s.is_signed else (1 << s.length) - 1
-        lo = s.minimum if s.minimum is not None else raw_lo * s.scale + s.offset
-        hi = s.maximum if s.maximum is not None else raw_hi * s.scale + s.offset
-        out.append(
-            _SignalLayout(s.name, s.start, s.length, s.is_signed, float(s.scale),
-                          float(s.offset), float(lo), float(hi))
-        )
-    return out
+def _plain(message: MessageLayout, s: SignalLayout) -> _SignalLayout:
+    """One signal for the compiled codecs: little-endian integers only. The range is the
+    DBC's, else what the raw bits can carry."""
+    if not s["little_endian"] or s["is_float"]:
+        raise ConfigError(f"{message['name']}.{s['name']}: the compiled codec handles "
+                          "little-endian integer signals only")
+    length, scale, offset = s["length"], s["scale"], s["offset"]
+    raw_lo = -(1 << (length - 1)) if s["signed"] else 0
+    raw_hi = (1 << (length - 1)) - 1 if s["signed"] else (1 << length) - 1
+    lo = s["minimum"] if s["minimum"] is not None else raw_lo * scale + offset
+    hi = s["maximum"] if s["maximum"] is not None else raw_hi * scale + offset
+    return _SignalLayout(s["name"], s["start"], length, s["signed"], scale, offset,
+                         float(lo), float(hi))
+
+
+def _layouts(message: MessageLayout) -> list[_SignalLayout]:
+    for s in message["signals"]:
+        if s["is_multiplexer"] or s["multiplexer_ids"]:
+            raise ConfigError(f"{message['name']}.{s['name']}: a multiplexed message has a "
+                              "codec of its own (MuxCodec)")
+    return [_plain(message, s) for s in message["signals"]]
+
+
+def _signal_of(message: MessageLayout, name: str) -> SignalLayout:
+    for s in message["signals"]:
+        if s["name"] == name:
+            return s
+    raise ConfigError(f"DBC message {message['name']} lacks the signal {name}")
 
 
 class Codec:
@@ -134,11 +156,11 @@ class Codec:
     :meth:`check` for length, CRC and range.
     """
 
-    def __init__(self, message: Message, frame_id: int) -> None:
+    def __init__(self, message: MessageLayout, frame_id: int) -> None:
         self.message = message
-        self.name: str = message.name
+        self.name: str = message["name"]
         self.frame_id = frame_id
-        self.length: int = message.length
+        self.length: int = message["length"]
         self.layouts = _layouts(message)
         self.signal_names: tuple[str, ...] = tuple(s.name for s in self.layouts)
         self.payload_signals: tuple[str, ...] = tuple(
@@ -149,7 +171,7 @@ class Codec:
         }
         self.index = {n: i for i, n in enumerate(self.signal_names)}
         self.counter_index = self.index["E2E_Counter"]
-        self.cycle_time_s = cycle_time_s(message)
+        self.cycle_time_s = message["cycle_time_s"]
         self._pack_payload = self._compile_pack()
         self._pack_by_name = self._compile_pack_by_name()
         self.unpack: Callable[[bytes | bytearray], tuple[float, ...]] = self._compile_unpack(False)
@@ -258,36 +280,68 @@ class Codec:
     def decode_dict(self, data: bytes | bytearray) -> dict[str, float]:
         return dict(zip(self.signal_names, self.unpack(data), strict=True))
 
+    def signal(self, name: str) -> SignalLayout:
+        """The DBC's definition of one signal (unit, range, scale, value table)."""
+        return _signal_of(self.message, name)
+
 
 def _range_error(name: str, value: float, lo: float, hi: float) -> None:
     raise SignalRangeError(f"{name} = {value!r} outside the DBC range [{lo}, {hi}]")
 
 
 class MuxCodec:
-    """A multiplexed message (off the hot path): cantools encode/decode plus E2E and range."""
+    """A multiplexed message (off the hot path): the multiplexer signal picks which signals
+    the frame carries. E2E and the DBC range as for :class:`Codec`; an unknown multiplexer
+    value is out of range."""
 
-    def __init__(self, message: Message, frame_id: int) -> None:
+    def __init__(self, message: MessageLayout, frame_id: int) -> None:
         self.message = message
-        self.name: str = message.name
+        self.name: str = message["name"]
         self.frame_id = frame_id
-        self.length: int = message.length
-        self.cycle_time_s = cycle_time_s(message)
-        self.mux_name = next(s.name for s in message.signals if s.is_multiplexer)
+        self.length: int = message["length"]
+        self.cycle_time_s = message["cycle_time_s"]
+        self.mux_name = next(s["name"] for s in message["signals"] if s["is_multiplexer"])
+        self._all = [(_plain(message, s), s["multiplexer_ids"]) for s in message["signals"]]
         self.limits: dict[str, tuple[float, float]] = {}
-        for s in message.signals:
-            lo = s.minimum if s.minimum is not None else -math.inf
-            hi = s.maximum if s.maximum is not None else math.inf
-            self.limits[s.name] = (float(lo), float(hi))
-        self.signal_names = tuple(s.name for s in message.signals)
+        for s in message["signals"]:
+            lo = s["minimum"] if s["minimum"] is not None else -math.inf
+            hi = s["maximum"] if s["maximum"] is not None else math.inf
+            self.limits[s["name"]] = (float(lo), float(hi))
+        self.signal_names = tuple(s["name"] for s in message["signals"])
+        #: the DBC range in raw counts: a value at a bound decodes a hair outside it
+        #: (65535 * 1e-5 > 0.65535), yet it is what a sender at that bound sends
+        self._raw_limits = {lay.name: (math.ceil((lay.minimum - lay.offset) / lay.scale
+                                                 - 1e-9),
+                                       math.floor((lay.maximum - lay.offset) / lay.scale
+                                                  + 1e-9))
+                            for lay, _ in self._all}
+        #: multiplexer value -> the signals of that frame, in DBC order
+        self.frames: dict[int, tuple[_SignalLayout, ...]] = {
+            mux: tuple(lay for lay, ids in self._all if ids is None or mux in ids)
+            for mux in sorted({i for _, ids in self._all for i in ids or ()})}
+
+    def signal(self, name: str) -> SignalLayout:
+        return _signal_of(self.message, name)
 
     def pack(self, counter: int, mux: int, values: dict[str, float]) -> bytearray:
+        """The frame of multiplexer value ``mux``: ``values`` holds exactly its signals."""
+        if mux not in self.frames:
+            _range_error(self.mux_name, mux, min(self.frames), max(self.frames))
         for name, v in values.items():
             lo, hi = self.limits[name]
             if not lo <= v <= hi:
                 _range_error(name, v, lo, hi)
-        data = bytearray(self.message.encode(
-            {**values, "E2E_CRC": 0, "E2E_Counter": counter, self.mux_name: mux},
-            strict=True))
+        given = {**values, "E2E_CRC": 0, "E2E_Counter": counter, self.mux_name: mux}
+        names = {lay.name for lay in self.frames[mux]}
+        if set(given) != names:
+            raise KeyError(f"{self.name} {self.mux_name}={mux} carries "
+                           f"{sorted(names - set(E2E_SIGNALS) - {self.mux_name})}, "
+                           f"got {sorted(values)}")
+        raw = 0
+        for lay in self.frames[mux]:
+            r = round((given[lay.name] - lay.offset) / lay.scale)
+            raw |= (r & ((1 << lay.length) - 1)) << lay.start
+        data = bytearray(raw.to_bytes(self.length, "little"))
         protect(data, self.frame_id)
         return data
 
@@ -296,17 +350,21 @@ class MuxCodec:
             return "wrong_length", None
         if not crc_ok(data, self.frame_id):
             return "wrong_crc", None
-        try:
-            decoded = self.message.decode(bytes(data), decode_choices=False)
-        except Exception:  # an unknown multiplexer value
+        raw = int.from_bytes(data, "little")
+        mux_lay = next(lay for lay, _ in self._all if lay.name == self.mux_name)
+        signals = self.frames.get((raw >> mux_lay.start) & ((1 << mux_lay.length) - 1))
+        if signals is None:
             return "out_of_range", None
-        if not isinstance(decoded, dict):
-            return "out_of_range", None
-        values: dict[str, Any] = decoded
-        for name, v in values.items():
-            lo, hi = self.limits[name]
-            if not isinstance(v, int | float) or not lo <= v <= hi:
+        values: dict[str, float] = {}
+        for lay in signals:
+            r = (raw >> lay.start) & ((1 << lay.length) - 1)
+            if lay.signed and r & (1 << (lay.length - 1)):
+                r -= 1 << lay.length
+            lo, hi = self._raw_limits[lay.name]
+            if not lo <= r <= hi:
                 return "out_of_range", None
+            values[lay.name] = (r if lay.scale == 1.0 and lay.offset == 0.0
+                                else r * lay.scale + lay.offset)
         return "ok", values
 
 
@@ -345,16 +403,18 @@ class Protocol:
             raise ConfigError(f"axis must be within 0..{MAX_AXES - 1}, got {axis}")
         self.axis = axis
         self.fd = frame_format == "fd"
-        self.db = load_database(dbc, frame_format)
+        self.layout = dbc_layout(dbc, frame_format)
+        self.messages = {m["name"]: m for m in self.layout["messages"]}
         self.codecs: dict[str, Codec] = {}
         self.mux_codecs: dict[str, MuxCodec] = {}
-        for m in self.db.messages:
-            if m.frame_id & AXIS_MASK:
-                raise ConfigError(f"DBC message {m.name} must have node bits 0 (axis 0 ID)")
-            if m.is_multiplexed():
-                self.mux_codecs[m.name] = MuxCodec(m, m.frame_id | axis)
+        for m in self.layout["messages"]:
+            if m["frame_id"] & AXIS_MASK:
+                raise ConfigError(f"DBC message {m['name']} must have node bits 0 "
+                                  "(axis 0 ID)")
+            if m["multiplexed"]:
+                self.mux_codecs[m["name"]] = MuxCodec(m, m["frame_id"] | axis)
             else:
-                self.codecs[m.name] = Codec(m, m.frame_id | axis)
+                self.codecs[m["name"]] = Codec(m, m["frame_id"] | axis)
         sensors = (self.SENSOR,) if self.fd else (self.ENCODER, self.CURRENTS)
         for name in (self.COMMAND, *sensors, self.STATUS, self.TIMING, self.ESTIMATES,
                      self.REQUEST):
@@ -375,7 +435,7 @@ class Protocol:
         self.estimates = self.mux_codecs[self.ESTIMATES]
         self.request = self.codecs[self.REQUEST]
         # enums from the DBC's value tables
-        enums = {key: value_enum(self.db.get_message_by_name(key[0]), key[1], needed)
+        enums = {key: value_enum(self.messages[key[0]], key[1], needed)
                  for key, needed in self.REQUIRED_VALUES.items()}
         self.drive_state: Any = enums["EmulatorStatus", "DriveState"]
         self.fault_code: Any = enums["EmulatorStatus", "FaultCode"]
@@ -385,21 +445,24 @@ class Protocol:
         self.run_mode: Any = enums["EmulatorTiming", "RunMode"]
         self.frame_format_code: Any = enums["EmulatorTiming", "FrameFormat"]
         # sequence moduli and the encoder's resolution, from the signals' lengths and scales
-        self.seq_modulo = 1 << self._signal(self.encoder.name, "SampleSeq").length
-        if 1 << self._signal(self.COMMAND, "AnswersSeq").length != self.seq_modulo:
+        self.seq_modulo = 1 << self._signal(self.encoder.name, "SampleSeq")["length"]
+        if 1 << self._signal(self.COMMAND, "AnswersSeq")["length"] != self.seq_modulo:
             raise ConfigError("DBC: AnswersSeq and SampleSeq must have the same length")
         # classic: PhaseCurrents carries SampleSeq's low bits; FD: one frame, the whole number
         self.seq_low_mask = (self.seq_modulo - 1 if self.fd else
-                             (1 << self._signal(self.CURRENTS, "SampleSeqLow").length) - 1)
+                             (1 << self._signal(self.CURRENTS, "SampleSeqLow")["length"]) - 1)
         angle = self._signal(self.encoder.name, "RotorAngle")
-        self.encoder_counts = 1 << angle.length
-        self.angle_resolution = float(angle.scale)
+        self.encoder_counts = 1 << angle["length"]
+        self.angle_resolution = float(angle["scale"])
 
-    def _signal(self, message: str, signal: str) -> Any:
-        try:
-            return self.db.get_message_by_name(message).get_signal_by_name(signal)
-        except KeyError:
-            raise ConfigError(f"DBC message {message} lacks the signal {signal}") from None
+    def _signal(self, message: str, signal: str) -> SignalLayout:
+        return _signal_of(self.messages[message], signal)
+
+    def signal(self, message: str, signal: str) -> SignalLayout:
+        """The DBC's definition of one signal of one message."""
+        if message not in self.messages:
+            raise ConfigError(f"DBC lacks the message {message}")
+        return self._signal(message, signal)
 
     def seq_delta(self, newer: int, older: int) -> int:
         """Signed distance between two sequence numbers, in -modulo/2 .. modulo/2 - 1."""
@@ -415,17 +478,17 @@ class Protocol:
                                     self.status.frame_id, self.timing.frame_id)))
 
     def all_axes_ids(self) -> set[int]:
-        return {m.frame_id | a for m in self.db.messages for a in range(MAX_AXES)}
+        return {m["frame_id"] | a for m in self.layout["messages"] for a in range(MAX_AXES)}
 
 
 
-def value_enum(message: Message, signal: str, needed: tuple[str, ...] = ()) -> Any:
+def value_enum(message: MessageLayout, signal: str, needed: tuple[str, ...] = ()) -> Any:
     """An IntEnum of a signal's DBC value table (``VAL_``); ``needed`` names must be in it."""
-    sig = message.get_signal_by_name(signal)
-    choices = {str(name): int(value) for value, name in (sig.choices or {}).items()}
+    choices = _signal_of(message, signal)["choices"]
     missing = [n for n in needed if n not in choices]
     if missing:
-        raise ConfigError(f"DBC {message.name}.{signal} lacks the values {', '.join(missing)}")
+        raise ConfigError(f"DBC {message['name']}.{signal} lacks the values "
+                          f"{', '.join(missing)}")
     return enum.IntEnum(signal, choices)
 
 
