@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 import weakref
 from pathlib import Path
@@ -53,6 +54,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 @pytest.hookimpl(trylast=True)
+def pytest_configure(config: pytest.Config) -> None:
+    # a suite started in the background of a non-interactive shell (`cmd &`) inherits SIGINT
+    # ignored, and so does every child it starts: python-can's logger, which these tests stop
+    # with SIGINT as a user's Ctrl-C would, would then never stop
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def pytest_collection_finish(session: pytest.Session) -> None:
     from . import vm_suite
 
