@@ -12,7 +12,7 @@ import numpy as np
 
 from drive_hil import motors
 from drive_hil.config import Scenario
-from drive_hil.faults import fault_table
+from drive_hil.faults import PLANT_FAULTS, fault_table
 from drive_hil.references import SpeedReference
 from drive_hil.summaries import ControllerSummary, EmulatorSummary
 from drive_hil.trace import Trace, as_source, last
@@ -152,11 +152,39 @@ def problems_of(sc: Scenario, emu: EmulatorSummary | None, ctrl: ControllerSumma
         out.append("controller: " + (safe.get("reason") or "no controller answered within "
                                      f"{sc.run.startup_timeout_s:g} s"))
     elif reason not in ("finished", "interrupted"):
-        # the safe state: the controller's commands (or their absence) brought it
+        # the safe state: the controller's commands (or their absence) brought it, or a
+        # fault the scenario injected did
+        cause = injected_cause(sc, safe.get("at_s")) if safe.get("entered") else None
         out.append(f"controller: the emulator ended in its safe state ({reason})"
+                   + (f" at {safe['at_s']:.4f} s" if cause else "")
                    + (f": {safe['reason']}" if safe.get("entered") and safe.get("reason")
-                      else ""))
+                      else "")
+                   + (f", {cause}" if cause else ""))
     return out
+
+
+#: what each injected fault kind does, for a line that names it
+_FAULT_WORDS = {"silence": "silenced", "drop": "dropped frames of", "burst_loss":
+                "dropped bursts of", "delay": "delayed", "corrupt": "corrupted",
+                "wrong_crc": "spoiled the CRC of", "wrong_counter": "shifted the counter of",
+                "duplicate": "duplicated", "reorder": "reordered"}
+
+
+def injected_cause(sc: Scenario, at_s: float | None) -> str | None:
+    """The injected fault whose window holds ``at_s``, or ended at most a watchdog's time
+    before it (the trip a fault causes comes that late), in words; None for none."""
+    if at_s is None:
+        return None
+    grace = sc.run.watchdog_periods * sc.run.control_period_s + 1e-9
+    for i, f in enumerate(sc.faults):
+        if f.start_s <= at_s <= f.end_s + grace:
+            end = f"{f.end_s:g} s" if math.isfinite(f.end_s) else "the end"
+            what = (f"the scenario's fault {i} {_FAULT_WORDS[f.kind]} the {f.target} frames"
+                    if f.kind in _FAULT_WORDS
+                    else f"the scenario's fault {i} ({f.kind} of the {PLANT_FAULTS[f.kind]})")
+            return (f"while {what} ({f.start_s:g} s to {end}): the reaction to that injected "
+                    "fault (criteria.safe_state_allowed = true lets a run pass with it)")
+    return None
 
 
 def second_senders(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary | None) -> list[str]:

@@ -288,6 +288,10 @@ class PythonEngine:
         bar = node.progress_bar(n)
         u = node._apply(first)
         n_done = n
+        silences = silence_windows(sc.faults)
+        watchdog = sc.run.watchdog_periods
+        no_new = 0  # samples in a row whose command was given up (the watchdog, in periods)
+        silenced = False
         for k in range(n):
             node.cycle = k
             t = k * dt
@@ -298,9 +302,23 @@ class PythonEngine:
                 node._send_sensors(k % modulo, x, t)
                 if node.wire.active:
                     node._flush_delayed()
-                cmd = self._await_answer(k, x, t)
+                was_silenced, silenced = silenced, any(a <= t < b for a, b in silences)
+                if was_silenced and not silenced:
+                    # the peer's silence counts from the end of the injected one
+                    node.heard_ns = max(node.heard_ns, node.clock.now_ns())
+                cmd = self._await_answer(k, x, t, SILENCED_OFFERS if silenced else None)
                 if cmd is not None:
                     u = node._apply(cmd)
+                    no_new = 0
+                elif node.state is not node.S.SAFE_STATE:
+                    # given up: no answer can come while the scenario silences the frames;
+                    # the held command stays applied (zero-order hold), the watchdog counts
+                    no_new += 1
+                    node.commands_lost += 1
+                    node.counts["misses"] += 1
+                    if no_new >= watchdog:
+                        node._enter_safe(t, node.F.COMMAND_TIMEOUT,
+                                         f"no valid command for {watchdog} periods")
             node._trip(x, t)
             if node.state is node.S.SAFE_STATE:  # lockstep: the run ends here
                 n_done = k
@@ -313,8 +331,8 @@ class PythonEngine:
             bar.close()
         return n_done
 
-    def _await_answer(self, k: int, x: tuple[float, ...], t: float) -> tuple[float, ...] | None:
-        node = self.node
+    def _await_answer(self, k: int, x: tuple[float, ...], t: float,
+                      give_up_after: int | None = None) -> tuple[float, ...] | None:
         """Lockstep: the valid command answering sample k, however long the controller takes.
 
         A sample whose answer has not come within ``run.command_timeout_s`` is offered again
@@ -322,23 +340,31 @@ class PythonEngine:
         with the answer it gave, so a slow or stopped controller changes nothing but the wall
         time). Only total silence of ``run.peer_timeout_s`` (PEER_LOST), or
         ``run.watchdog_periods`` offers answered by nothing valid (COMMAND_INVALID), end the
-        run in the safe state."""
+        run in the safe state. Inside a silence the scenario injects (of the sensor frames or
+        of the commands), the sample is given up (None) after ``give_up_after`` offers, and
+        silence is no peer's loss: the run's own time goes on, and the watchdog judges in
+        periods."""
+        node = self.node
         clock, run = node.clock, node.sc.run
         seq = k % node.proto.seq_modulo
         timeout_ns = round(run.command_timeout_s * 1e9)
         first_ns = clock.now_ns()
-        invalid_offers = 0
+        invalid_offers = offers = 0
         while True:
             offer_ns = clock.now_ns()
             cmd = node._receive_command(seq, offer_ns + timeout_ns)
             now = clock.now_ns()
+            offers += 1
             if cmd is not None:
                 lat = now - first_ns
                 node.latency.add(lat)
                 if lat > node.period_ns:  # what a real-time run at this period would miss
                     node.counts["would_miss"] += 1
                 return cmd
-            if now - node.heard_ns >= run.peer_timeout_s * 1e9:
+            if give_up_after is not None:
+                if offers >= give_up_after:
+                    return None
+            elif now - node.heard_ns >= run.peer_timeout_s * 1e9:
                 node.commands_lost += 1
                 node._enter_safe(t, node.F.PEER_LOST, f"the controller was silent for "
                                  f"{run.peer_timeout_s:g} s (no frame at all)")
@@ -353,8 +379,31 @@ class PythonEngine:
                                      + (f" ({why})" if why else ""))
                     return None
             node.counts["reoffers"] += 1
+            if node.wire.active:  # the delayed frames whose time came while it waited
+                node._flush_delayed()
             node._send_sensors(seq, x, t)
 
+
+
+#: lockstep, inside an injected silence: offers of a sample before it is given up (no
+#: valid answer can come; the re-offer shows a controller it was not forgotten)
+SILENCED_OFFERS = 2
+
+
+#: fault kinds that, at probability 1, leave no frame they hit usable
+_SPOILING = ("drop", "corrupt", "wrong_crc")
+
+
+def silence_windows(faults: Any) -> list[tuple[float, float]]:
+    """The simulated-time windows in which the scenario silences or spoils every sensor
+    frame or every command (silence; drop, corrupt, wrong_crc with probability 1): no
+    sample there can be answered, however often it is offered."""
+    from drive_hil.faults import targets_of
+
+    sample = {"EncoderSample", "PhaseCurrents", "SensorSample", "VoltageCommand"}
+    return [(f.start_s, f.end_s) for f in faults
+            if (f.kind == "silence" or (f.kind in _SPOILING and f.probability >= 1.0))
+            and sample & set(targets_of(f))]
 
 
 # ----------------------------------------------------------------------------- compiled
