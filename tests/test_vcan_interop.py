@@ -37,13 +37,25 @@ def _emulator_frames(out: Path) -> int:
     return int(emu["frames"]["tx"]) + int(emu["frames"]["rx"])
 
 
-@pytest.mark.timeout(900)
-def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
-    _need("candump", "cansend", "cc", "make")
-    build = tmp_path / "build"
+def build_c_controller(build: Path) -> Path:
+    """examples/c_controller, its frame layout generated from the DBC by cantools."""
     cantools = Path(sys.executable).parent / "cantools"
     subprocess.run(["make", "-C", str(ROOT / "examples" / "c_controller"), f"BUILD={build}",
                     f"CANTOOLS={cantools}"], check=True, capture_output=True, timeout=300)
+    return build / "c_controller"
+
+
+@pytest.mark.timeout(900)
+def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
+    _need("candump", "cansend")
+    # built beforehand where the test runs in an emulated VM (tests/vm_suite.py: the same
+    # files and compiler on the host, two and a half minutes less of emulated CPU)
+    prebuilt = os.environ.get("DRIVE_HIL_C_CONTROLLER")
+    if prebuilt:
+        c_controller = Path(prebuilt)
+    else:
+        _need("cc", "make")
+        c_controller = build_c_controller(tmp_path / "build")
     out = tmp_path / "run"
     log = tmp_path / "candump.log"
     with log.open("w") as logf:
@@ -59,7 +71,7 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
              "socketcan:vcan0", "--out", str(out), "--report",
              "--set", "criteria.estimate_rel_error=inf", "--set", "run.busy_poll_us=0"],
             cwd=ROOT)
-        ctrl = subprocess.Popen([str(build / "c_controller"), "vcan0"],
+        ctrl = subprocess.Popen([str(c_controller), "vcan0"],
                                 stdout=subprocess.PIPE, text=True)
         # wait until the emulator runs (its sensor frames are in the log; in the VM, starting
         # Python takes a while), then put foreign frames on the bus
@@ -96,10 +108,23 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
         assert rep["latency_us"][k] > 0  # the C controller's latency, on the emulator's clock
     rx = rep["emulator"]["rx_counters"]
     assert rx["unknown_id"] >= 1 and rx["wrong_length"] >= 1 and rx["wrong_crc"] >= 1
-    # the candump -L log decodes with cantools and analyzes with drive-hil
-    dec = subprocess.run([sys.executable, "-m", "cantools", "decode", "dbc/drive.dbc"],
-                         stdin=log.open(), capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert "VoltageCommand(" in dec.stdout and "EncoderSample(" in dec.stdout
+    # the candump -L log reads with python-can and decodes with cantools (its first frames:
+    # decoding all 15000 takes minutes of emulated CPU), and analyzes with drive-hil
+    import can
+    import cantools
+
+    db = cantools.database.load_file(str(ROOT / "dbc" / "drive.dbc"))
+    decoded = set()
+    with can.CanutilsLogReader(str(log)) as reader:
+        for i, msg in enumerate(reader):
+            if i == 2000:
+                break
+            try:
+                db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+            except (KeyError, cantools.database.DecodeError):  # the injected unknown ID
+                continue  # and the injected short command
+            decoded.add(db.get_message_by_frame_id(msg.arbitration_id).name)
+    assert {"VoltageCommand", "EncoderSample", "PhaseCurrents"} <= decoded
     an = subprocess.run([sys.executable, "-m", "drive_hil.cli", "analyze", str(log), "--json"],
                         capture_output=True, text=True, cwd=ROOT, timeout=300)
     res = json.loads(an.stdout)

@@ -81,8 +81,16 @@ def start(base: Path | None = None) -> VmJob:
     vcan0, the seed scenario over ``--bus auto`` and the CAN FD contract."""
     d = Path(tempfile.mkdtemp(prefix="drive-hil-vm-suite-", dir=base))
     out, out_fd = d / "vmrun", d / "vmrun_fd"
+    # the C controller of the interop test, built here: cantools and cc under CPU emulation
+    # take two and a half minutes; where this fails, the guest builds it itself
+    prebuilt = ""
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        from .test_vcan_interop import build_c_controller
+
+        prebuilt = f"DRIVE_HIL_C_CONTROLLER={build_c_controller(d / 'c_controller')} "
     script = (
-        f"DRIVE_HIL_NO_MF4=1 {sys.executable} -m pytest -q -p no:cacheprovider tests/transport "
+        f"DRIVE_HIL_NO_MF4=1 {prebuilt}{sys.executable} -m pytest -q -p no:cacheprovider "
+        "tests/transport "
         f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {d / 'pt'} && "
         # 0.2 s, the estimates unjudged: the emulated CPU is slow, and the estimators'
         # convergence is the host's to test
