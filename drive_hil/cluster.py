@@ -64,8 +64,9 @@ def run_on_dask(cases: list[Any], scheduler: str, progress: bool,
     fn = task
     cluster = local_cluster(workers) if scheduler == "local" else None
     try:
-        client = distributed.Client(cluster if cluster is not None else scheduler,
-                                    timeout="20s")
+        # how long to try a scheduler: Dask's own setting (distributed.comm.timeouts.connect,
+        # DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT; 30 s by default)
+        client = distributed.Client(cluster if cluster is not None else scheduler)
     except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
         if cluster is not None:
             cluster.close()

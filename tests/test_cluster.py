@@ -90,9 +90,11 @@ def test_workers_without_the_hil_resource_are_refused(tmp_path: Path) -> None:
 @pytest.mark.parametrize("address", ["tcp://127.0.0.1:9", "foo"])
 def test_an_unreachable_or_malformed_scheduler_is_one_line(tmp_path: Path,
                                                            address: str) -> None:
+    # Dask's connect timeout, short: a closed port is retried until it runs out
     r = subprocess.run([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid", "run.seed=1,2",
                         "--out", str(tmp_path / "x"), "--scheduler", address],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "2s"})
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot connect" in lines[0], r.stderr
