@@ -16,8 +16,10 @@ from drive_hil.engine_choice import requested
 from drive_hil.host import netns
 
 ROOT = Path(__file__).resolve().parent.parent
+#: (tests/test_startup.py is not among them: the start-up handshake comes before the loop
+#: an engine runs, in code both engines share)
 FILES = ("tests/test_realtime.py", "tests/test_realtime_blame.py", "tests/test_two_process.py",
-         "tests/test_run_core.py", "tests/test_startup.py")
+         "tests/test_run_core.py")
 
 
 def _compiled_ran() -> bool:
