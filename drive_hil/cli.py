@@ -64,6 +64,12 @@ def build_parser(analysis: bool = True) -> argparse.ArgumentParser:
                    description="List the scenarios shipped with drive-hil, usable by name "
                    "from any folder (drive-hil run pmsm_seed).", epilog=EPILOG)
 
+    p = sub.add_parser("schema", help="the JSON Schema of report.json",
+                       description="Print the versioned JSON Schema (draft 2020-12) that every "
+                       "report.json validates against (docs/report.md explains the keys).",
+                       epilog=EPILOG)
+    p.add_argument("document", choices=["report"], help="which file's schema")
+
     p = sub.add_parser("run", help="run a scenario: emulator and controller as two processes",
                        description="Start the emulator and the controller as two OS processes "
                        "on one bus, record every frame, write report.json and plots.",
@@ -286,6 +292,15 @@ def _dbc(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
+def _schema(args: argparse.Namespace, argv: list[str]) -> int:
+    import json
+
+    from drive_hil.schema import report_schema
+
+    print(json.dumps(report_schema(), indent=2))
+    return 0
+
+
 def _scenarios(args: argparse.Namespace, argv: list[str]) -> int:
     from drive_hil.scenario import load_scenario, packaged_scenarios
 
@@ -366,7 +381,7 @@ def _scenario_command(args: argparse.Namespace, argv: list[str]) -> int:
 
 #: subcommand -> its function (set on each subparser with set_defaults)
 COMMANDS = {"analyze": _analyze, "wcrt": _wcrt, "sweep": _sweep, "describe": _describe,
-            "dbc": _dbc, "scenarios": _scenarios, "vcan": _vcan, "vm": _vm,
+            "dbc": _dbc, "scenarios": _scenarios, "schema": _schema, "vcan": _vcan, "vm": _vm,
             "run": _scenario_command, "emulator": _scenario_command,
             "controller": _scenario_command}
 

@@ -302,10 +302,11 @@ VERDICT_KEYS = ("passed", "ended_by", "exit_status", "failed_side", "problems", 
 
 
 def verdict_first(report: dict[str, Any]) -> dict[str, Any]:
-    """The report with its verdict keys first, each present (None where a kind of report has
-    no value for it), the rest in their order."""
-    return ({k: report.get(k) for k in VERDICT_KEYS}
-            | {k: v for k, v in report.items() if k not in VERDICT_KEYS})
+    """The report with every key of its schema, the verdict first (None where a kind of
+    report has no value: :func:`drive_hil.schema.complete`)."""
+    from drive_hil.schema import complete
+
+    return complete(report)
 
 
 #: how an emulator run ends by the rig's own failure

@@ -13,6 +13,7 @@ import signal
 import sys
 import weakref
 from pathlib import Path
+from typing import Any
 
 if os.environ.get("DRIVE_HIL_NO_MF4"):
     # python-can imports its MF4 writer (asammdf, pandas) with the others: about 30 s of an
@@ -156,6 +157,45 @@ def _no_leaked_processes():
         with contextlib.suppress(OSError):
             os.kill(pid, 9)
     assert not leaked, f"test left child processes running: {sorted(leaked)}"
+
+
+# ---- 4. every report.json a test leaves validates against `drive-hil schema report`
+_validator: Any = None
+
+
+def _report_validator() -> Any:
+    global _validator
+    if _validator is None:
+        import jsonschema
+
+        from drive_hil.schema import report_schema
+
+        _validator = jsonschema.Draft202012Validator(report_schema())
+    return _validator
+
+
+def invalid_report(path: Path) -> str | None:
+    """Why the report at ``path`` fails its schema, or None."""
+    import json
+
+    try:
+        doc = json.loads(path.read_text())
+    except ValueError as exc:
+        return f"not JSON: {exc}"
+    errors = sorted(_report_validator().iter_errors(doc), key=lambda e: list(e.path))
+    return "; ".join(f"{'/'.join(map(str, e.path)) or '(top)'}: {e.message[:200]}"
+                     for e in errors[:5]) or None
+
+
+@pytest.fixture(autouse=True)
+def _reports_match_their_schema(request: pytest.FixtureRequest):
+    yield
+    tmp = request.node.funcargs.get("tmp_path")
+    if tmp is None:
+        return
+    bad = {str(p): why for p in Path(tmp).rglob("report.json")
+           if p.is_file() and (why := invalid_report(p))}
+    assert not bad, f"reports that fail drive-hil schema report: {bad}"
 
 
 @pytest.fixture
