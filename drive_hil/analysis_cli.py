@@ -52,6 +52,8 @@ def add_parsers(sub: Any, epilog: str) -> None:
                    help="exit 1 when METRIC OP VALUE holds, e.g. deadline_misses>0, "
                         "bus_load>0.7, e2e_errors>0; repeatable. Metrics: "
                         + ", ".join(METRICS))
+    p.add_argument("--junit", default=None, metavar="FILE",
+                   help="also write the thresholds as JUnit XML (one testcase each)")
 
     p = sub.add_parser("wcrt", help="worst-case response times of the DBC's message set",
                        description="Worst-case response time of every message by the revised "
@@ -195,6 +197,12 @@ def run_analyze(args: argparse.Namespace) -> int:
         res["outputs"] = [str(p) for p in write_outputs(res, fr, db, Path(args.out))]
     failures = crossed(res, thresholds)
     res["fail_on"] = {"thresholds": [str(th) for th in thresholds], "crossed": failures}
+    if args.junit:
+        from drive_hil import junit
+
+        junit.write_suites(args.junit, [junit.analyze_suite(str(args.log),
+                                                            res["fail_on"]["thresholds"],
+                                                            failures)])
     if args.json:
         res.pop("bus_load_windows", None) if not args.out else None
         print(dumps(res))

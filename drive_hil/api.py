@@ -79,7 +79,7 @@ class Report:
     @property
     def criteria(self) -> list[Criterion]:
         return [Criterion(c["name"], c["value"], c["limit"], bool(c["passed"]))
-                for c in self.data.get("criteria", [])]
+                for c in (self.data.get("criteria") or [])]
 
     @property
     def failed_criteria(self) -> list[Criterion]:
@@ -87,11 +87,11 @@ class Report:
 
     @property
     def problems(self) -> list[str]:
-        return list(self.data.get("problems", []))
+        return list(self.data.get("problems") or [])
 
     @property
     def cycles(self) -> int:
-        return int(self.data.get("cycles", 0))
+        return int(self.data.get("cycles") or 0)
 
     def criterion(self, name: str) -> Criterion:
         for c in self.criteria:

@@ -11,7 +11,7 @@ import os
 import re
 import sys
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from drive_hil.argtypes import positive_float, positive_int
 from drive_hil.errors import HilError, Interrupted, did_you_mean
@@ -147,6 +147,8 @@ def build_parser(analysis: bool = True) -> argparse.ArgumentParser:
                         "'local' for a LocalCluster here (needs drive-hil[cluster]; "
                         "docs/cluster.md); default: the local pool of --jobs")
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--junit", default=None, metavar="FILE",
+                   help="also write the runs as JUnit XML (one testcase per run)")
     p.add_argument("--bus", default="auto", help="bus spec for every run (default auto)")
     p.add_argument("--lan", action="store_true", help="allow udp_multicast onto the network")
 
@@ -258,10 +260,12 @@ def _sweep(args: argparse.Namespace, argv: list[str]) -> int:
                      args.lan, progress=sys.stderr.isatty() and not args.no_progress,
                      scheduler=args.scheduler)
     except SweepInterrupted as stop:
+        _sweep_junit(args, stop.rows)
         ran = sum(1 for r in stop.rows if not str(r.get("problem", "")).startswith("not run"))
         print(f"drive-hil: sweep interrupted: {ran}/{len(stop.rows)} runs done -> "
               f"{Path(args.out) / 'summary.md'}", file=sys.stderr)
         return 128 + stop.signum
+    _sweep_junit(args, rows)
     ok = sum(1 for r in rows if r.get("passed"))
     if args.json:
         print(dumps({"passed": ok == len(rows), "runs": len(rows), "runs_passed": ok,
@@ -269,6 +273,13 @@ def _sweep(args: argparse.Namespace, argv: list[str]) -> int:
     else:
         print(f"drive-hil: sweep {ok}/{len(rows)} passed -> {Path(args.out) / 'summary.md'}")
     return 0 if ok == len(rows) else 1
+
+
+def _sweep_junit(args: argparse.Namespace, rows: list[dict[str, Any]]) -> None:
+    if args.junit:
+        from drive_hil import junit
+
+        junit.write_suites(args.junit, [junit.sweep_suite(Path(args.scenario).stem, rows)])
 
 
 def _describe(args: argparse.Namespace, argv: list[str]) -> int:
@@ -376,7 +387,8 @@ def _scenario_command(args: argparse.Namespace, argv: list[str]) -> int:
         print(dumps(report))
     else:
         _print_summary(report, out, args.quiet)
-    return int(report.get("exit_status", 0 if report.get("passed") else 1))
+    status = report.get("exit_status")
+    return int(status) if status is not None else 0 if report.get("passed") else 1
 
 
 #: subcommand -> its function (set on each subparser with set_defaults)
@@ -426,7 +438,7 @@ def _print_summary(report: dict, out: Path, quiet: bool) -> None:
     verdict = ("INTERRUPTED" if report.get("ended_by") == "interrupted"
                else "PASS" if report.get("passed") else "FAIL")
     if not quiet:
-        for c in report.get("criteria", []):
+        for c in (report.get("criteria") or []):
             v = c["value"]
             vs = "n/a" if v is None else f"{v:.4g}"
             lim = "-" if c["limit"] is None else f"{c['limit']:.4g}"
@@ -436,7 +448,7 @@ def _print_summary(report: dict, out: Path, quiet: bool) -> None:
             print(f"  latency p50/p99/max: {lat['p50']:.1f} / {lat['p99']:.1f} / "
                   f"{lat['max']:.1f} us; cycles {report.get('cycles')}, "
                   f"wall {report.get('wall_time_s')} s, bus {report.get('bus')}")
-        for p in report.get("problems", []):
+        for p in (report.get("problems") or []):
             print(f"  problem: {p}")
     print(f"drive-hil: {verdict} {report.get('scenario')} -> {out / 'report.json'}")
 

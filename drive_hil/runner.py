@@ -347,8 +347,8 @@ def verdict_line(report: dict[str, Any], path: Path) -> str:
     """One line for CI logs: the verdict, what failed first and why, where the report is."""
     if report.get("passed"):
         return f"drive-hil: PASS {report.get('scenario')} -> {path}"
-    failed = [c["name"] for c in report.get("criteria", []) if not c["passed"]]
-    why = "; ".join([*report.get("problems", [])[:2],
+    failed = [c["name"] for c in (report.get("criteria") or []) if not c["passed"]]
+    why = "; ".join([*(report.get("problems") or [])[:2],
                      *([f"criteria failed: {', '.join(failed)}"] if failed else [])])
     return f"drive-hil: FAIL {report.get('scenario')}: {why} -> {path}"
 

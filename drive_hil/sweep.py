@@ -139,8 +139,8 @@ def run_case(case: Case) -> dict[str, Any]:
         return row
     row["passed"] = bool(rep.get("passed"))
     if not row["passed"]:  # a failed row says why: its first problems and failed criteria
-        failed = [c["name"] for c in rep.get("criteria", []) if not c.get("passed")]
-        row["problem"] = "; ".join(rep.get("problems", [])[:2]) or (
+        failed = [c["name"] for c in (rep.get("criteria") or []) if not c.get("passed")]
+        row["problem"] = "; ".join((rep.get("problems") or [])[:2]) or (
             f"criteria failed: {', '.join(failed)}" if failed else "failed")
         row["failed_criteria"] = ", ".join(failed)
     tr = rep.get("tracking") or {}
@@ -149,8 +149,6 @@ def run_case(case: Case) -> dict[str, Any]:
     row["torque_ripple"] = rep.get("torque_ripple")
     for est_name, e in (rep.get("estimates") or {}).items():
         row[f"{est_name}_rel_error"] = e.get("rel_error")
-    if rep.get("estimate_errors"):
-        row["estimate_error_norm"] = rep["estimate_errors"].get("relative_norm")
     return row
 
 

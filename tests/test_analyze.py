@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import can
@@ -234,9 +235,19 @@ def test_answers_to_queued_offers_of_one_sample_count_once(tmp_path: Path) -> No
 def test_fail_on_thresholds_fail_a_log_with_misses(tmp_path: Path) -> None:
     path = _write(tmp_path / "x.blf", synthetic_frames())  # 4 of 200 commands late
     args = ["analyze", str(path), "--cycle-us", "1000", "--json"]
-    r = _cli(*args, "--fail-on", "deadline_misses>0", "--fail-on", "bus_load>0.99")
+    junit = tmp_path / "analyze.xml"
+    r = _cli(*args, "--fail-on", "deadline_misses>0", "--fail-on", "bus_load>0.99",
+             "--junit", str(junit))
     assert r.returncode == 1, r.stderr
     assert "deadline_misses>0: deadline_misses is 4" in r.stderr
+    # one JUnit testcase per threshold, the crossed one failed with its value
+    (suite,) = ET.parse(junit).getroot().findall("testsuite")
+    cases = {c.get("name"): c for c in suite.findall("testcase")}
+    assert list(cases) == ["deadline_misses>0", "bus_load>0.99"]
+    assert cases["deadline_misses>0"].find("failure").get("message") == (
+        "deadline_misses>0: deadline_misses is 4")
+    assert cases["bus_load>0.99"].find("failure") is None
+    assert suite.get("tests") == "2" and suite.get("failures") == "1"
     assert "bus_load" not in r.stderr  # a threshold not crossed says nothing
     res = json.loads(r.stdout)
     assert res["fail_on"]["crossed"] == ["deadline_misses>0: deadline_misses is 4"]

@@ -283,13 +283,21 @@ def test_a_failed_sweep_row_says_why(tmp_path: Path) -> None:
     r = subprocess.run([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid", "run.seed=1",
                         "--set", "run.duration_s=0.05", "--set",
                         "criteria.speed_final_error_rpm=1e-9", "--out", str(tmp_path / "sw"),
-                        "--json"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+                        "--json", "--junit", str(tmp_path / "sweep.xml")],
+                       capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 1, r.stderr
     (row,) = json.loads(r.stdout)["rows"]
     assert row["passed"] is False
     assert "speed_final_error_rpm" in row["failed_criteria"]
     assert row["problem"].startswith("criteria failed: ") and "speed_final_error_rpm" in row[
         "problem"]
+    # and in JUnit XML: one suite, the run's case failed with the same reason
+    import xml.etree.ElementTree as ET
+
+    (suite,) = ET.parse(tmp_path / "sweep.xml").getroot().findall("testsuite")
+    (case,) = suite.findall("testcase")
+    assert case.get("name") == row["run"]
+    assert case.find("failure").get("message") == row["problem"]
 
 
 @pytest.mark.netns

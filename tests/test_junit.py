@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from drive_hil.host import netns
+from drive_hil.junit import sweep_suite
 from drive_hil.junit import testsuite as suite_of
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,3 +51,19 @@ def test_drive_hil_run_writes_junit_beside_its_report(tmp_path: Path) -> None:
     assert names["speed_rms_error_rpm"].find("failure") is not None
     assert names["lost_frames"].find("failure") is None and names["run"].find("failure") is None
     assert int(suite.get("tests")) == len(names) and suite.get("failures") == "1"
+
+
+def test_a_sweep_is_one_suite_with_a_case_per_run() -> None:
+    rows = [{"run": "seed=1", "passed": True},
+            {"run": "seed=2", "passed": False, "problem": "controller: ended: peer_lost",
+             "failed_criteria": "lost_frames, miss_rate"},
+            {"run": "seed=3", "passed": False, "problem": "not run: the sweep was interrupted"}]
+    suite = sweep_suite("pmsm_known", rows)
+    cases = suite.findall("testcase")
+    assert [c.get("name") for c in cases] == ["seed=1", "seed=2", "seed=3"]
+    assert cases[0].find("failure") is None and cases[0].find("skipped") is None
+    failure = cases[1].find("failure")
+    assert failure.get("message") == "controller: ended: peer_lost"
+    assert "failed criteria: lost_frames, miss_rate" in failure.text
+    assert cases[2].find("skipped") is not None
+    assert (suite.get("tests"), suite.get("failures"), suite.get("skipped")) == ("3", "1", "1")
