@@ -297,7 +297,7 @@ class ControllerNode:
                                            (p.TIMING, sc.run.status_period_s))}
         self.rejected = {"unknown_id": 0, "other_axis": 0, "wrong_length": 0, "wrong_crc": 0,
                          "out_of_range": 0, "e2e_sequence": 0, "error_or_remote": 0,
-                         "foreign_sender": 0}
+                         "foreign_sender": 0, "stale_sample": 0}
         self.pending: tuple[float, ...] | None = None
         self.pending_since = 0.0
         self.last_seq: int | None = None
@@ -422,10 +422,11 @@ class ControllerNode:
             if values is not None:
                 self.emulator_period = float(values[self.i_control_period])
         elif name == Protocol.SENSOR:  # FD: the whole sample in one frame
-            if values is not None:  # else rejected (corrupt, repeated, out of sequence)
+            if values is not None and not self._stale(int(values[self.i_seq])):
                 self._control(values, values)
         elif name == Protocol.ENCODER:
-            if values is not None:  # else rejected (corrupt, repeated, out of sequence)
+            # else rejected (corrupt, repeated, out of sequence, or an older sample)
+            if values is not None and not self._stale(int(values[self.i_seq])):
                 if self.pending is not None:  # its currents never came
                     self._safe_answer(int(self.pending[self.i_seq]))
                     self.incomplete += 1
@@ -452,10 +453,40 @@ class ControllerNode:
         else:
             self.safe_seen_at = None
 
+    def _stale(self, seq: int) -> bool:
+        """A sample older than the newest one taken, or a copy of the one waiting for its
+        currents: a replayed frame (its E2E counter can pass by chance after a gap). It is
+        counted (``stale_sample``) and never reaches the laws, nor displaces the genuine
+        sample. In lockstep the sample answered last may come again: offered again."""
+        newest = int(self.pending[self.i_seq]) if self.pending is not None else self.last_seq
+        if newest is None:
+            return False
+        d = self.proto.seq_delta(seq, newest)
+        if d < 0 or (d == 0 and (self.realtime or self.pending is not None)):
+            self.rejected["stale_sample"] += 1
+            return True
+        return False
+
+    def _stale_currents(self, values: tuple[float, ...]) -> bool:
+        """Currents of an older sample than the one waiting (or, with none waiting, than the
+        last one answered): a replay, ignored like :meth:`_stale`."""
+        ref = (int(self.pending[self.i_seq]) if self.pending is not None
+               else self.last_seq)
+        if ref is None:
+            return False
+        mask = self.proto.seq_low_mask
+        back = (ref - int(values[self.i_seq_low])) & mask
+        if (0 < back <= mask // 2) or (back == 0 and self.pending is None):
+            self.rejected["stale_sample"] += 1
+            return True
+        return False
+
     def _on_currents(self, values: tuple[float, ...] | None) -> None:
         pending = self.pending
         if values is None and pending is None:
             return  # a rejected copy of a sample already answered, or noise
+        if values is not None and self._stale_currents(values):
+            return
         mask = self.proto.seq_low_mask
         if (values is None or pending is None
                 or (int(pending[self.i_seq]) & mask) != int(values[self.i_seq_low])):
