@@ -17,7 +17,8 @@ Both own the rig's overruns the same way:
 allows it), ``compiled`` or ``python``. The compiled engine (``_rtengine``, C, built by ``pip
 install`` where a compiler is found) takes runs on drive-hil's lean links (udp_multicast,
 socketcan) with a PMSM or SRM plant and no sensor, plant or command-side fault; any other run
-takes the Python engine, and the report's ``engine`` says which ran and why.
+(among them a lockstep run whose controller silences its commands) takes the Python engine,
+and the report's ``engine`` says which ran and why.
 """
 
 from __future__ import annotations
@@ -96,6 +97,9 @@ def compiled_cannot_run(node: EmulatorNode) -> str:
                 "drive-hil's udp_multicast and socketcan links)")
     if node.wire.active or node.rx_wire.active or node.plant_faults.active:
         return "faults are injected (the Python engine applies them)"
+    if node.sc.run.mode == "lockstep" and silence_windows(node.sc.faults):
+        # the controller silences its commands: the Python engine gives those samples up
+        return "a silence in lockstep (the Python engine gives its samples up)"
     from drive_hil.records import StreamRecorder
 
     if not isinstance(node.rec, StreamRecorder):
