@@ -5,6 +5,8 @@ Runs natively where vcan0 is up and inside the VM in CI (tests/test_vm_socketcan
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import shutil
@@ -15,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from drive_hil.wire.bus import socketcan_up
+from drive_hil import cli
+from drive_hil.wire.bus import resolve_auto, socketcan_up
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.vcan,
@@ -125,9 +128,10 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
                 continue  # and the injected short command
             decoded.add(db.get_message_by_frame_id(msg.arbitration_id).name)
     assert {"VoltageCommand", "EncoderSample", "PhaseCurrents"} <= decoded
-    an = subprocess.run([sys.executable, "-m", "drive_hil.cli", "analyze", str(log), "--json"],
-                        capture_output=True, text=True, cwd=ROOT, timeout=300)
-    res = json.loads(an.stdout)
+    # in this process: a Python start costs most of a minute in the emulated VM
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        assert cli.main(["analyze", str(log), "--json"]) == 0
+    res = json.loads(printed.getvalue())
     assert res["frames"] >= 3 * rep["cycles"]
     cmd = res["messages"]["VoltageCommand"]
     # the injected bad CRC and the injected short frame both fail E2E; the short one is
@@ -138,11 +142,12 @@ def test_c_controller_can_utils_and_injection(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root")
 def test_drive_hil_vcan_up_and_down() -> None:
-    up = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vcan", "up", "--name", "vcan7"],
-                        capture_output=True, text=True, timeout=300)  # Python in an emulated VM
-    assert up.returncode == 0, up.stderr
+    # the command in this process (a Python start costs most of a minute in the emulated VM)
+    assert cli.main(["vcan", "up", "--name", "vcan7"]) == 0
     assert socketcan_up("vcan7")
-    down = subprocess.run([sys.executable, "-m", "drive_hil.cli", "vcan", "down", "--name",
-                           "vcan7"],
-                          capture_output=True, text=True, timeout=300)
-    assert down.returncode == 0 and not Path("/sys/class/net/vcan7").exists()
+    assert cli.main(["vcan", "down", "--name", "vcan7"]) == 0
+    assert not Path("/sys/class/net/vcan7").exists()
+
+
+def test_auto_takes_vcan0_where_it_is_up() -> None:
+    assert str(resolve_auto()) == "socketcan:vcan0"

@@ -33,14 +33,11 @@ def test_socketcan_suite_in_vm(request: pytest.FixtureRequest, tmp_path: Path) -
     assert " passed" in stdout and "failed" not in stdout and "skipped" not in stdout
     # the command was longer than a kernel command line, and reached the guest whole
     assert stdout.strip().splitlines()[-1].strip() == str(len(vm_suite.LONG_WORD))
-    out, out_fd = job.out, job.out_fd
-    rep = json.loads((out / "report.json").read_text())
-    assert rep["bus"] == "socketcan:vcan0"
+    rep = json.loads((job.out / "report.json").read_text())
+    assert rep["bus"] == "socketcan:vcan0"  # --bus auto took vcan0
+    assert rep["provenance"]["dbc"] == "drive_fd.dbc"
     assert rep["passed"] is True and rep["frames"]["lost"] == 0
     assert rep["tracking"]["speed_final_error_rpm"] < 1.0
-    fd = json.loads((out_fd / "report.json").read_text())
-    assert fd["bus"] == "socketcan:vcan0" and fd["provenance"]["dbc"] == "drive_fd.dbc"
-    assert fd["passed"] is True and fd["frames"]["lost"] == 0
 
 
 def test_a_vm_that_does_not_boot_is_stopped_with_everything_below_it(tmp_path: Path) -> None:

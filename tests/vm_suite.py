@@ -56,10 +56,6 @@ class VmJob:
     def out(self) -> Path:
         return self.dir / "vmrun"
 
-    @property
-    def out_fd(self) -> Path:
-        return self.dir / "vmrun_fd"
-
     def wait(self, timeout: float) -> tuple[int, str, str]:
         try:
             code = self.proc.wait(timeout=timeout)
@@ -78,9 +74,11 @@ class VmJob:
 
 def start(base: Path | None = None) -> VmJob:
     """Boot the VM and run, inside it: the transport contract and the interop tests on
-    vcan0, the seed scenario over ``--bus auto`` and the CAN FD contract."""
+    vcan0, and one `drive-hil run` of the CAN FD seed scenario over ``--bus auto`` (the
+    classic contract crosses vcan0 in both: the nodes of the contract tests, the emulator
+    process and the C controller of the interop test)."""
     d = Path(tempfile.mkdtemp(prefix="drive-hil-vm-suite-", dir=base))
-    out, out_fd = d / "vmrun", d / "vmrun_fd"
+    out = d / "vmrun"
     # the C controller of the interop test, built here: cantools and cc under CPU emulation
     # take two and a half minutes; where this fails, the guest builds it itself
     prebuilt = ""
@@ -92,13 +90,11 @@ def start(base: Path | None = None) -> VmJob:
         f"DRIVE_HIL_NO_MF4=1 {prebuilt}{sys.executable} -m pytest -q -p no:cacheprovider "
         "tests/transport "
         f"tests/test_vcan_interop.py --bus socketcan:vcan0 --basetemp {d / 'pt'} && "
-        # 0.2 s, the estimates unjudged: the emulated CPU is slow, and the estimators'
+        # two processes on real vcan, `auto` resolving to it, the CAN FD wire contract (MTU
+        # 72); 0.2 s, the estimates unjudged: the emulated CPU is slow, and the estimators'
         # convergence is the host's to test
-        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed.toml --bus auto --no-plots "
-        f"{SHORT} --out {out} && "
-        # the CAN FD wire contract on real vcan (MTU 72)
-        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed_fd.toml "
-        f"--bus socketcan:vcan0 --no-plots {SHORT} --out {out_fd} && "
+        f"{sys.executable} -m drive_hil.cli run scenarios/pmsm_seed_fd.toml --bus auto "
+        f"--no-plots {SHORT} --out {out} && "
         # virtme passes its command on the kernel command line, which x86 cuts at 2048 bytes
         # (a long one used to hang the guest): drive-hil vm hands it over in a file
         f"printf %s {LONG_WORD} | wc -c"
