@@ -283,6 +283,7 @@ typedef struct {
   double i_max, w_max;
   /* command selection */
   long long newest, applied, no_new;
+  int heard_cmd; /* a valid command frame came during this tick (of any sample) */
   int have_newest;
   double newest_cmd[MAX_SIGS];
   long long *sent; /* publication time of each sample, by seq; 0: not published */
@@ -454,6 +455,7 @@ static void take_command(Engine *e, double ts, const uint8_t *data, int n) {
   long long rx_ns = (long long)nearbyint(ts * 1e9) + e->wall_to_clock;
   if (!(read_ns - 1000000000LL < rx_ns && rx_ns <= read_ns)) rx_ns = read_ns;
   monitor_frame(e, (double)rx_ns * 1e-9);
+  e->heard_cmd = 1;
   long long k = e->k, mod = e->seq_modulo;
   long long d = seq_delta((long long)v[e->ci_answers], (k - 1) % mod, mod);
   if (d > 0) {
@@ -801,6 +803,7 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
                                                     strerror(err)));
       }
       e->due += e->period_ns;
+      e->heard_cmd = 0;
       e->phase = PH_RECV;
       /* fall through */
     case PH_RECV: {
@@ -867,10 +870,12 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
         apply_command(e, e->newest_cmd);
         e->applied = e->newest;
         e->no_new = 0;
-      } else if (!rig_late) {
-        /* only a sample the rig published on time can be the controller's miss */
+      } else if (!rig_late || !e->heard_cmd) {
+        /* only a sample the rig published on time can be the controller's miss; a period
+         * the rig was late in that brought no command at all still counts for the watchdog
+         * (a silent controller is silent however late the rig is) */
         e->no_new++;
-        e->commands_lost++;
+        if (!rig_late) e->commands_lost++;
         if (e->no_new >= e->watchdog && !e->safe) {
           e->safe = 1;
           e->safe_why = SAFE_WATCHDOG;

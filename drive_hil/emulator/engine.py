@@ -164,6 +164,7 @@ class PythonEngine:
         while k <= n:
             node.cycle = k - 1
             due += period_ns
+            heard_cmd = False  # a valid command frame came in this tick (of any sample)
             while True:  # until tick k take commands as they come, and drain the bus even
                 # when this tick is late: a late emulator must not leave commands unread
                 now = clock.now_ns()
@@ -181,6 +182,7 @@ class PythonEngine:
                 if cmd is None:
                     continue
                 node.cmd_monitor.frame(rx_ns * 1e-9)
+                heard_cmd = True
                 d = delta(int(cmd[i_seq]), (k - 1) % modulo)
                 if d > 0:
                     node.rx.future_command += 1
@@ -247,9 +249,12 @@ class PythonEngine:
                 u = node._apply(newest_cmd)
                 applied = newest
                 no_new = 0
-            elif not rig_late:  # only a sample published on time is the controller's miss
+            elif not rig_late or not heard_cmd:
+                # only a sample published on time is the controller's miss; a period the
+                # rig was late in that brought no command at all still counts for the
+                # watchdog (a silent controller is silent however late the rig is)
                 no_new += 1
-                node.commands_lost += 1
+                node.commands_lost += 0 if rig_late else 1
                 if no_new >= watchdog:
                     why = node.evidence()
                     node._enter_safe(t, node.F.COMMAND_TIMEOUT,
