@@ -16,6 +16,8 @@ from drive_hil.wire.protocol import Protocol
 
 from .helpers import run_nodes
 
+pytestmark = pytest.mark.slow  # closed-loop runs under a flood: not in -m quick
+
 OVERRIDES = ["run.duration_s=0.1", "criteria.estimate_rel_error=inf"]
 SCENARIOS = {"classic": "pmsm_seed", "fd": "pmsm_seed_fd"}
 
