@@ -216,7 +216,10 @@ def _report(sc: Scenario, bus: can.BusABC, emu: Any, ctrl: Any,
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
         write_json(d / REPORT_JSON, report.data)
-        np.savez(d / "trace.npz", **trace)
+        from drive_hil.references import reference_column
+
+        np.savez(d / "trace.npz", **trace,
+                 omega_ref=reference_column(sc.reference)(np.asarray(trace["t"])))
     return report
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import os
 import struct
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -205,7 +206,8 @@ def has_spools(out: Path) -> bool:
 
 
 def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
-             chunk: int = 1 << 16) -> int:
+             chunk: int = 1 << 16,
+             derived: Mapping[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> int:
     """Turn the spools of ``out`` into ``log_file`` and ``trace.npz`` and remove them; returns
     the frames written. Chunks of ``chunk`` frames are sorted by time with a carry of the last
     second, so memory stays bounded and frames a node recorded slightly out of order (kernel
@@ -241,7 +243,7 @@ def finalize(out: Path, log_file: str, channel: int | str = LOG_CHANNEL,
     tpath = out / TRACE_SPOOL
     if tpath.exists():
         try:
-            write_npz(tpath, out / TRACE_NPZ)
+            write_npz(tpath, out / TRACE_NPZ, derived=derived)
         except OSError as exc:
             with contextlib.suppress(OSError):
                 (out / TRACE_NPZ).unlink()

@@ -6,6 +6,10 @@ d^2 omega*/dt^2; the profiles here are piecewise polynomial so all three exist.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numpy as np
+
 from drive_hil.config import ReferenceConfig
 from drive_hil.units import RPM
 
@@ -40,3 +44,9 @@ class SpeedReference:
 
     def speed(self, t: float) -> float:
         return self(t)[0]
+
+
+def reference_column(cfg: ReferenceConfig) -> Callable[[np.ndarray], np.ndarray]:
+    """omega*(t) of these times [mechanical rad/s]: trace.npz's ``omega_ref`` column."""
+    ref = SpeedReference(cfg)
+    return lambda t: np.fromiter((ref.speed(float(x)) for x in t), dtype=float, count=len(t))

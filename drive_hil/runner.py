@@ -85,14 +85,18 @@ def disk_line(error: str, report_written: bool, out: Path) -> str:
     return f"{error} ({kept})"
 
 
-def _finalize_keeping(out: Path, log_file: str,
+def _finalize_keeping(out: Path, sc: Scenario,
                       problems: list[str]) -> tuple[int | None, str | None]:
-    """The log and trace.npz from the spools: the frames logged, and a record that cannot be
-    written (a full disk) as its line, the partial file removed and its spool kept."""
+    """The log and trace.npz (with the speed reference, ``omega_ref``) from the spools: the
+    frames logged, and a record that cannot be written (a full disk) as its line, the
+    partial file removed and its spool kept."""
+    from drive_hil.references import reference_column
+
     if not has_spools(out):
         return None, None
     try:
-        return finalize(out, log_file), None
+        return finalize(out, sc.run.log_file,
+                        derived={"omega_ref": reference_column(sc.reference)}), None
     except RecordError as exc:
         problems.append(f"rig: {exc}")
         return None, str(exc)
@@ -320,7 +324,7 @@ def _emulator_results(sc: Scenario, spec: BusSpec, out: Path, standalone: bool, 
 
     problems = ([f"rig: interrupted by {signal.Signals(result.interrupted_by).name}"]
                 if result.interrupted_by is not None else [])
-    _, kept = _finalize_keeping(out, sc.run.log_file, problems)
+    _, kept = _finalize_keeping(out, sc, problems)
     if result.record_error is not None:
         problems.insert(0, f"rig: {result.record_error}")
     trace = _load_trace(out)
@@ -663,7 +667,7 @@ def _merge(sc: Scenario, spec: BusSpec, out: Path, plots: bool, wall: float,
     minimal one when the emulator wrote nothing), the plots."""
     from drive_hil.report import build_report
 
-    log_frames, disk = _finalize_keeping(out, sc.run.log_file, problems)
+    log_frames, disk = _finalize_keeping(out, sc, problems)
     # the nodes' own files, written by drive-hil's node processes: their shape is the
     # summaries' (drive_hil.summaries)
     emu = cast("EmulatorSummary | None", _read_json(out / EMULATOR_JSON))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import zipfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Protocol
@@ -260,28 +260,36 @@ def envelope(trace: Trace, names: Sequence[str], points: int = 2000) -> dict[str
     return {c: np.concatenate(v) for c, v in parts.items()}
 
 
-def write_npz(spool: Path, npz: Path, rows: int = CHUNK_ROWS) -> None:
+def write_npz(spool: Path, npz: Path, rows: int = CHUNK_ROWS,
+              derived: Mapping[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> None:
     """trace.npz (deflated, as ``np.savez_compressed``) from the row spool: one pass splits the
     rows into per-column files beside it, a second streams each into the archive. A partly
-    written last row is dropped. Raises OSError (a full disk); the caller removes the
-    partial file."""
+    written last row is dropped. ``derived`` adds columns computed from ``t``, chunk by chunk
+    (the speed reference). Raises OSError (a full disk); the caller removes the partial
+    file."""
+    extra = dict(derived or {})
     with open(spool, "rb") as f:
         names = f.readline().decode().strip().split(",")
         body = f.tell()
         width = 8 * len(names)
         total = (spool.stat().st_size - body) // width
-        parts = [npz.with_name(f"{npz.name}.{i}.part") for i in range(len(names))]
+        columns = [*names, *extra]
+        parts = [npz.with_name(f"{npz.name}.{i}.part") for i in range(len(columns))]
+        t_col = names.index("t") if "t" in names else None
         try:
             with contextlib.ExitStack() as stack:
                 files = [stack.enter_context(open(p, "wb")) for p in parts]
                 for lo in range(0, total, rows):
                     n = min(rows, total - lo)
                     block = np.frombuffer(f.read(n * width), dtype="<f8").reshape(n, -1)
-                    for i, fp in enumerate(files):
-                        fp.write(np.ascontiguousarray(block[:, i]).tobytes())
+                    for i in range(len(names)):
+                        files[i].write(np.ascontiguousarray(block[:, i]).tobytes())
+                    for fp, fn in zip(files[len(names):], extra.values(), strict=True):
+                        t = block[:, t_col] if t_col is not None else np.empty(0)
+                        fp.write(np.asarray(fn(t), dtype="<f8").tobytes())
             with zipfile.ZipFile(npz, "w", compression=zipfile.ZIP_DEFLATED,
                                  allowZip64=True) as zf:
-                for name, part in zip(names, parts, strict=True):
+                for name, part in zip(columns, parts, strict=True):
                     _write_member(zf, name, part, total)
         finally:
             for p in parts:

@@ -91,6 +91,7 @@ def test_a_stopped_run_keeps_its_records_and_says_why(tmp_path: Path, sig: str,
         assert f"rig: interrupted by {sig}" in rep["problems"]
     with np.load(tmp_path / "trace.npz") as z:
         assert z["t"].size == rep["cycles"]
+        assert z["omega_ref"].size == z["t"].size  # the speed reference beside the plant
     assert blf_frames(tmp_path / "frames.blf") == rep["emulator"]["log_frames"] > 0
     assert not (tmp_path / "frames.spool").exists()
 

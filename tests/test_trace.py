@@ -153,3 +153,26 @@ def test_report_and_plots_of_a_long_trace_stay_in_bounded_memory(tmp_path: Path)
     whole_long = (1 << 19) * len(NAMES) * 8 / 2**20  # 20 MiB of columns
     assert long < 1.1 * short + 0.5, f"peak {long:.1f} MiB against {short:.1f} MiB"
     assert long < 0.5 * whole_long
+
+
+def test_trace_npz_carries_the_speed_reference_of_every_row(tmp_path: Path) -> None:
+    """omega_ref: the scenario's reference at each row's t, from the spool (drive-hil run)
+    and from memory (the in-process API)."""
+    from drive_hil import api
+    from drive_hil.references import SpeedReference
+    from drive_hil.scenario import load_scenario
+
+    sc = load_scenario("scenarios/pmsm_seed.toml", ["run.duration_s=0.02"])
+    api.run_in_process(sc, out=tmp_path / "mem")
+    spool = tmp_path / "trace.spool"
+    with open(spool, "wb") as f:
+        f.write(b"t,x\n" + np.column_stack([np.arange(5) * 0.01, np.ones(5)]).tobytes())
+    from drive_hil.references import reference_column
+
+    write_npz(spool, tmp_path / "spooled.npz", rows=2,
+              derived={"omega_ref": reference_column(sc.reference)})
+    ref = SpeedReference(sc.reference)
+    for path in (tmp_path / "mem" / "trace.npz", tmp_path / "spooled.npz"):
+        with np.load(path) as z:
+            want = [ref.speed(float(t)) for t in z["t"]]
+            assert z["omega_ref"].tolist() == want, path
