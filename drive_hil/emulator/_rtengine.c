@@ -287,6 +287,7 @@ typedef struct {
   int have_newest;
   double newest_cmd[MAX_SIGS];
   long long *sent; /* publication time of each sample, by seq; 0: not published */
+  unsigned char *lost_mark; /* counted lost at its tick, by seq: its late answer takes it back */
   long long wall_to_clock, late_publication_ns;
   int safe, reset_pending;
   double sim_time, last_cmd_t;
@@ -477,6 +478,10 @@ static void take_command(Engine *e, double ts, const uint8_t *data, int n) {
     long long due_ns = e->t0 + (answered + 1) * e->period_ns +
                        (published_late > e->late_publication_ns ? published_late : 0);
     if (rx_ns > due_ns) e->late++;
+  }
+  if (fresh && e->lost_mark[answered % mod]) { /* late, not lost: counted late above */
+    e->lost_mark[answered % mod] = 0;
+    e->commands_lost--;
   }
   if (fresh) {
     e->newest = answered;
@@ -875,7 +880,10 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
          * the rig was late in that brought no command at all still counts for the watchdog
          * (a silent controller is silent however late the rig is) */
         e->no_new++;
-        if (!rig_late) e->commands_lost++;
+        if (!rig_late) {
+          e->commands_lost++;
+          e->lost_mark[(k - 1) % mod] = 1;
+        }
         if (e->no_new >= e->watchdog && !e->safe) {
           e->safe = 1;
           e->safe_why = SAFE_WATCHDOG;
@@ -938,6 +946,7 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
         return event(EV_SEND_ERROR, Py_BuildValue("(is)", errno, strerror(errno)));
       }
       e->sent[k % e->seq_modulo] = mono_ns();
+      e->lost_mark[k % e->seq_modulo] = 0;
       e->phase = PH_END_OF_TICK;
       if (clipped) return event(EV_CLIPPED, Py_BuildValue("(id)", clipped, e->sim_time));
     }
@@ -962,6 +971,7 @@ static void Engine_dealloc(Engine *e) {
   PyMem_Free(e->frames.buf);
   PyMem_Free(e->rows.buf);
   PyMem_Free(e->sent);
+  PyMem_Free(e->lost_mark);
   wire_free(&e->w);
   PyMem_Free(e->load.table);
   PyMem_Free(e->latency.counts);
@@ -1122,7 +1132,9 @@ static int Engine_init(Engine *e, PyObject *args, PyObject *kw) {
   e->frames.buf = PyMem_Malloc((size_t)frames_cap * e->frames.rec);
   e->rows.buf = PyMem_Malloc((size_t)rows_cap * e->rows.rec);
   e->sent = PyMem_Calloc((size_t)e->seq_modulo, sizeof(long long));
-  if (!e->frames.buf || !e->rows.buf || !e->sent || !e->latency.counts || !e->lateness.counts) {
+  e->lost_mark = PyMem_Calloc((size_t)e->seq_modulo, 1);
+  if (!e->frames.buf || !e->rows.buf || !e->sent || !e->lost_mark || !e->latency.counts ||
+      !e->lateness.counts) {
     PyErr_NoMemory();
     return -1;
   }

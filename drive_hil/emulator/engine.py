@@ -146,6 +146,7 @@ class PythonEngine:
         bar = node.progress_bar(n)
         counts = node.counts
         sent = [0] * modulo  # publication time of each sample, by seq; 0: not published
+        lost_mark = bytearray(modulo)  # counted lost at its tick: its late answer takes it back
         sent[0] = first_sent_ns
         u = node._apply(first)
         newest = 0  # newest sample answered by a valid command: the handshake answered 0
@@ -204,6 +205,9 @@ class PythonEngine:
                         published_late if published_late > late_publication_ns else 0)
                     if rx_ns > due_ns:
                         counts["late"] += 1
+                if fresh and lost_mark[answered % modulo]:  # late, not lost: counted late
+                    lost_mark[answered % modulo] = 0
+                    node.commands_lost -= 1
                 if fresh:
                     newest, newest_cmd = answered, cmd
                 elif answered == 0:  # to a queued start-up offer: asked for, not stale
@@ -254,7 +258,9 @@ class PythonEngine:
                 # rig was late in that brought no command at all still counts for the
                 # watchdog (a silent controller is silent however late the rig is)
                 no_new += 1
-                node.commands_lost += 0 if rig_late else 1
+                if not rig_late:
+                    node.commands_lost += 1
+                    lost_mark[(k - 1) % modulo] = 1
                 if no_new >= watchdog:
                     why = node.evidence()
                     node._enter_safe(t, node.F.COMMAND_TIMEOUT,
@@ -274,6 +280,7 @@ class PythonEngine:
                 node._send_status(t)
             node._send_sensors(k % modulo, x, t)
             sent[k % modulo] = clock.now_ns()
+            lost_mark[k % modulo] = 0
             if bar is not None and k & 255 == 0:
                 bar.update(256)
             k += 1
