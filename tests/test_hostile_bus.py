@@ -60,11 +60,9 @@ def clean_trace(frame_format: str) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in e.trace.items()}
 
 
-#: (a replay flood on the classic contract, where a sample is two frames, still changed
-#: the trace once in a quiet CI run: open, see the closing note of the seventh session)
-CASES = [("bad_crc", ("wrong_crc",), "classic"), ("bad_length", ("wrong_length",), "classic"),
-         ("bad_crc", ("wrong_crc",), "fd"), ("bad_length", ("wrong_length",), "fd"),
-         ("replay", ("e2e_sequence", "stale_sample"), "fd")]
+CASES = [(kind, counted, fmt) for fmt in ("classic", "fd")
+         for kind, counted in (("bad_crc", ("wrong_crc",)), ("bad_length", ("wrong_length",)),
+                               ("replay", ("e2e_sequence", "stale_sample", "unpaired")))]
 
 
 @pytest.mark.parametrize(("kind", "counted", "frame_format"), CASES)

@@ -2,10 +2,12 @@
 
 For each sample k it needs EncoderSample k and PhaseCurrents k (paired by SampleSeqLow), both
 passing their E2E checks; it hands the complete sample to its motor kind's control stage
-(:mod:`drive_hil.controller.stages`) and answers with one VoltageCommand echoing k. A sample it
-cannot complete (a sensor frame lost or failing E2E) gets a safe answer instead, OutputEnable = 0,
-once the sample is known to be incomplete (the next sample starts, or in real time half a
-period passes), so neither side waits on it. In lockstep nothing here depends on wall time.
+(:mod:`drive_hil.controller.stages`) and answers with one VoltageCommand echoing k. In real
+time a sample it cannot complete (a sensor frame lost or failing E2E) gets a safe answer
+instead, OutputEnable = 0, once the sample is known to be incomplete (the next sample starts,
+or half a period passes), so neither side waits on it. In lockstep it answers complete samples
+only: the emulator offers a sample again until its answer comes, so a bad or replayed frame
+(a third node's too) is counted and ignored. In lockstep nothing here depends on wall time.
 It stops when the emulator reports FINISHED (or, in lockstep, SAFE_STATE), or when the
 emulator stays silent for ``run.peer_timeout_s``: every wait is bounded.
 
@@ -297,7 +299,8 @@ class ControllerNode:
                                            (p.TIMING, sc.run.status_period_s))}
         self.rejected = {"unknown_id": 0, "other_axis": 0, "wrong_length": 0, "wrong_crc": 0,
                          "out_of_range": 0, "e2e_sequence": 0, "error_or_remote": 0,
-                         "foreign_sender": 0, "stale_sample": 0}
+                         "foreign_sender": 0, "stale_sample": 0,
+                         "unpaired": 0}
         self.pending: tuple[float, ...] | None = None
         self.pending_since = 0.0
         self.last_seq: int | None = None
@@ -483,28 +486,38 @@ class ControllerNode:
 
     def _on_currents(self, values: tuple[float, ...] | None) -> None:
         pending = self.pending
-        if values is None and pending is None:
-            return  # a rejected copy of a sample already answered, or noise
+        if values is None and (pending is None or not self.realtime):
+            # a rejected frame (counted): a copy of a sample already answered, noise, or in
+            # lockstep a spoiled copy that the emulator offers again; the pairing waits for
+            # the genuine currents, so a third node's bad frames never change the run
+            return
         if values is not None and self._stale_currents(values):
             return
         mask = self.proto.seq_low_mask
-        if (values is None or pending is None
-                or (int(pending[self.i_seq]) & mask) != int(values[self.i_seq_low])):
-            # this sample cannot be completed: answer it safely if we know which it is
-            if pending is not None:
-                seq = int(pending[self.i_seq])
-            elif (values is not None and self.last_seq is not None
-                  and ((self.last_seq + 1) & mask) == int(values[self.i_seq_low])):
-                seq = (self.last_seq + 1) % self.proto.seq_modulo
-            else:
-                seq = -1
-            if seq >= 0 and self.answered != seq:
-                self._safe_answer(seq)
-                self.last_seq = seq
-            self.incomplete += 1
-            self.pending = None
+        if (values is not None and pending is not None
+                and (int(pending[self.i_seq]) & mask) == int(values[self.i_seq_low])):
+            self._control(pending, values)
             return
-        self._control(pending, values)
+        if not self.realtime:
+            # lockstep: currents that complete no waiting sample (a replay, or a sample whose
+            # EncoderSample was lost) are ignored; the emulator offers the sample again, and
+            # nothing here answers a sample before both its frames came
+            assert values is not None
+            self.rejected["unpaired"] += 1
+            return
+        # real time: this sample cannot be completed; answer it safely if we know which it is
+        if pending is not None:
+            seq = int(pending[self.i_seq])
+        elif (values is not None and self.last_seq is not None
+              and ((self.last_seq + 1) & mask) == int(values[self.i_seq_low])):
+            seq = (self.last_seq + 1) % self.proto.seq_modulo
+        else:
+            seq = -1
+        if seq >= 0 and self.answered != seq:
+            self._safe_answer(seq)
+            self.last_seq = seq
+        self.incomplete += 1
+        self.pending = None
 
     def _control(self, sample: tuple[float, ...], currents: tuple[float, ...]) -> None:
         """One complete sample through the stage, and its command."""
