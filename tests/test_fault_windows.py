@@ -88,3 +88,39 @@ def test_the_docs_silence_example_ends_on_the_watchdog_in_two_processes(
     line = next(p for p in rep["problems"] if "safe state" in p and "fault 0" in p)
     assert "silenced the command frames (0.2 s to 0.25 s)" in line
     assert "silent for" not in " ".join(rep["problems"])
+
+
+#: real time: every case above, one after another in one run at 2 kHz, each for 2 ms
+RT_WINDOW_S, RT_GAP_S, RT_FIRST_S, RT_PERIOD_S = 0.002, 0.01, 0.05, 5e-4
+RT_EXTRA = {**EXTRA, "delay": ", delay_s = 0.0007", "burst_loss": ", count = 2, interval_s = 0.001"}
+
+
+@pytest.mark.netns
+@pytest.mark.slow
+@pytest.mark.skipif(not netns.available(), reason="no private network namespace")
+def test_every_fault_window_ends_in_real_time(tmp_path: Path) -> None:
+    """Each fault kind, on each side, for four periods of the wall clock: it fires, stops at
+    its window's end (no more injections than its frames or periods there), and the run goes
+    on to its end without a safe state (a 40-period watchdog rides through every window)."""
+    faults = []
+    for i, (kind, target) in enumerate(CASES):
+        start = RT_FIRST_S + i * RT_GAP_S
+        faults.append(f'{{kind = "{kind}", target = "{target}", start_s = {start:.4f}, '
+                      f'end_s = {start + RT_WINDOW_S:.4f}{RT_EXTRA.get(kind, "")}}}')
+    duration = RT_FIRST_S + len(CASES) * RT_GAP_S
+    r = subprocess.run([*netns.unshare_argv(), sys.executable, "-m", "drive_hil.cli", "run",
+                        "pmsm_realtime", "--no-plots", "--quiet", "--out", str(tmp_path),
+                        "--set", f"faults=[{', '.join(faults)}]",
+                        "--set", f"run.duration_s={duration:.4f}",
+                        "--set", "run.watchdog_periods=40", "--set", "plant.max_current_a=65",
+                        *(f"--set={s}" for s in BASE[1:])],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    rep = json.loads((tmp_path / "report.json").read_text())
+    skip_if_the_rig_overran(rep)
+    assert rep["ended_by"] == "finished", (rep["problems"], r.stderr)
+    assert rep["emulator"]["safe_state"]["entered"] is False, rep["emulator"]["safe_state"]
+    periods = round(RT_WINDOW_S / RT_PERIOD_S) + 2  # the window, and a period either side
+    for f in rep["faults"]:
+        assert f["injected"] >= 1, f
+        per_period = 2 if f["target"] == "sensor" else 1  # classic: two sensor frames
+        assert f["injected"] <= per_period * periods, f
