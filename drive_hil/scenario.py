@@ -292,6 +292,23 @@ def _cross_check(sc: Scenario) -> None:
     if sc.plant.max_current_a > i_wire + 1e-9:
         raise ConfigError(f"plant.max_current_a {sc.plant.max_current_a:g} is beyond what "
                           f"Current_a/b/c carry ({i_wire:g} A): lower the trip")
+    # nothing clipped silently: every command the inverter can apply, the DC link and the
+    # run's times must fit the wire (drive-hil describe lists its ranges)
+    u_wire = proto.command.limits["Voltage_a"][1]
+    u_peak = motors.get(sc.motor.kind).max_phase_voltage(sc.plant.v_dc)
+    if u_peak > u_wire + 1e-9:
+        raise ConfigError(f"plant.v_dc {sc.plant.v_dc:g}: its phase voltages reach "
+                          f"{u_peak:.1f} V, beyond what Voltage_a/b/c carry ({u_wire:g} V); "
+                          "lower v_dc")
+    if "DcLinkVoltage" in proto.encoder.limits:
+        v_wire = proto.encoder.limits["DcLinkVoltage"][1]
+        if sc.plant.v_dc > v_wire + 1e-9:
+            raise ConfigError(f"plant.v_dc {sc.plant.v_dc:g} is beyond what DcLinkVoltage "
+                              f"carries ({v_wire:g} V)")
+    for msg, signal in ((proto.status, "SimTime"), (proto.encoder, "SampleTime")):
+        if signal in msg.limits and r.duration_s > msg.limits[signal][1] + 1e-9:
+            raise ConfigError(f"run.duration_s {r.duration_s:g} is beyond what {signal} "
+                              f"carries ({msg.limits[signal][1]:g} s): split the run")
     for f in sc.faults:  # a wire fault's message must exist in this scenario's contract
         if (f.kind in WIRE_FAULTS and f.target not in ("sensor", "command")
                 and f.target not in proto.by_id_name):

@@ -118,6 +118,16 @@ def test_describe_gives_what_a_foreign_controller_needs(tmp_path: Path) -> None:
                       ("plant.max_current_a=80", "Current_a/b/c carry (65.534 A)")):
         bad = _cli("describe", "pmsm_known", "--set", key, cwd=tmp_path)
         assert bad.returncode == 2 and wire in bad.stderr, bad.stderr
+    # so is a DC link whose phase voltages the wire cannot carry, or a run longer than SimTime
+    for scenario, key, wire in (
+            ("pmsm_known", "plant.v_dc=800", "reach 461.9 V, beyond what Voltage_a/b/c carry"),
+            ("pmsm_seed_fd", "plant.v_dc=800", "reach 461.9 V, beyond what Voltage_a/b/c"),
+            ("srm_load", "plant.v_dc=300", "reach 300.0 V, beyond what Voltage_a/b/c carry"),
+            ("pmsm_known", "run.duration_s=1700", "beyond what SimTime carries (1677.72 s)")):
+        bad = _cli("describe", scenario, "--set", key, cwd=tmp_path)
+        assert bad.returncode == 2 and wire in bad.stderr, bad.stderr
+        assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert _cli("describe", "pmsm_known", "--set", "plant.v_dc=354", cwd=tmp_path).returncode == 0
     md = _cli("describe", "pmsm_seed", "--markdown", cwd=tmp_path)
     assert md.stdout.startswith("# Datasheet: pmsm (pmsm_seed)")
 

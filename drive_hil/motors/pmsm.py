@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -130,6 +131,8 @@ KIND = register(MotorKind(
     controller_table=PmsmControllerSettings,
     criteria_table=PmsmCriteria,
     tracking_criteria=tracking_criteria,
+    # the two-level bridge's linear range: a star phase voltage of at most v_dc / sqrt 3
+    max_phase_voltage=lambda v_dc: v_dc / math.sqrt(3.0),
     units={
         "r_s": ("R_s", "ohm", "stator resistance per phase"),
         "l_d": ("L_d", "H", "d-axis inductance"),
