@@ -147,6 +147,12 @@ class PlantConfig:
     max_current_a: float = field(default=30.0, metadata=positive())
     #: the over-speed trip; at most what RotorSpeed carries (327.67 rad/s: 3129 rpm)
     max_speed_rpm: float = field(default=3000.0, metadata=positive())
+    #: outputs off (OutputEnable = 0, the safe state): "open", every switch off as
+    #: dbc/drive.dbc says (PMSM: the freewheeling diodes, which rectify into the DC link
+    #: above its voltage; SRM: -v_dc through the diodes until each current is zero), or
+    #: "short" (PMSM: the active short circuit of the three lower switches; SRM: the
+    #: zero-voltage freewheeling loop)
+    safe_state: str = field(default="open", metadata=choice("open", "short"))
 
 
 @dataclass(frozen=True)

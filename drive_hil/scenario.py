@@ -295,7 +295,8 @@ def _cross_check(sc: Scenario) -> None:
     # nothing clipped silently: every command the inverter can apply, the DC link and the
     # run's times must fit the wire (drive-hil describe lists its ranges)
     u_wire = proto.command.limits["Voltage_a"][1]
-    u_peak = motors.get(sc.motor.kind).max_phase_voltage(sc.plant.v_dc)
+    peak_of = motors.get(sc.motor.kind).max_phase_voltage
+    u_peak = peak_of(sc.plant.v_dc) if peak_of is not None else 0.0
     if u_peak > u_wire + 1e-9:
         raise ConfigError(f"plant.v_dc {sc.plant.v_dc:g}: its phase voltages reach "
                           f"{u_peak:.1f} V, beyond what Voltage_a/b/c carry ({u_wire:g} V); "

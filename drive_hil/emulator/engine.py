@@ -479,7 +479,7 @@ def engine_config(node: EmulatorNode) -> dict[str, Any]:
     ld = sc.load
     table = node.load._table
     cfg.update(motor=sc.motor.kind, params=params, dt=node.dt, substeps=sc.plant.substeps,
-               v_dc=node.v_dc,
+               v_dc=node.v_dc, safe_open=int(sc.plant.safe_state == "open"),
                load=(_LOADS[ld.kind], float(getattr(ld, "torque_nm", 0.0)),
                      float(ld.start_s), float(ld.end_s), float(getattr(ld, "hold_s", 1.0)),
                      b"" if table is None else np.ascontiguousarray(table, "<f8").tobytes()))

@@ -103,8 +103,8 @@ class MotorKind:
     #: checks across tables that only this kind needs (ConfigError)
     check: Callable[[Scenario], None] = _no_check
     #: v_dc -> the largest phase voltage its inverter applies, which a command must be able
-    #: to carry on the wire (default: each phase switched to +-v_dc, as the SRM's bridges)
-    max_phase_voltage: Callable[[float], float] = field(default=lambda v_dc: v_dc)
+    #: to carry on the wire (a v_dc beyond is refused); None: the kind does not say
+    max_phase_voltage: Callable[[float], float] | None = None
     #: the datasheet (drive-hil describe): parameter -> (symbol, unit, meaning)
     units: dict[str, tuple[str, str, str]] = field(default_factory=dict)
     #: the datasheet's conventions: angle zero, axes, transforms, what the wire's signals mean

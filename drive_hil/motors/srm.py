@@ -147,6 +147,8 @@ if TYPE_CHECKING:  # mypy checks the factories named below against the nodes' Pr
 
 KIND = register(MotorKind(
     name="srm",
+    # three asymmetric half bridges: each phase switched to +-v_dc
+    max_phase_voltage=lambda v_dc: v_dc,
     description="3-phase 6/4 switched reluctance motor, seed 000 (commutators, "
                 "feedback-linearizing control, five adaptive update laws)",
     table=SrmTable,

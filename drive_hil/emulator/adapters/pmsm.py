@@ -10,15 +10,20 @@ from typing import Any
 from drive_hil.config import Scenario
 from drive_hil.emulator.adapters import PHASE_ANGLE
 from drive_hil.emulator.inverter import limit_star_voltage
-from drive_hil.emulator.plant import pmsm
+from drive_hil.emulator.plant import pmsm, pmsm_open
 from drive_hil.models.pmsm import DRIFTABLE, ESTIMATE_SETS
 from drive_hil.models.transforms import dq_to_abc, inverse_park, park
 from drive_hil.units import RPM
 
+#: the input that marks the open bridge (all six switches off) for the stepper
+OPEN = (math.nan, math.nan)
+
 
 class PmsmAdapter:
     """PMSM behind a two-level bridge: commands become a stationary-frame voltage vector
-    limited to v_dc / sqrt(3); outputs off is the zero voltage vector."""
+    limited to v_dc / sqrt(3). Outputs off is every switch open
+    (:mod:`drive_hil.emulator.plant.pmsm_open`: the freewheeling diodes) or, with
+    ``plant.safe_state = "short"``, the zero voltage vector (the active short circuit)."""
 
     trace_names: tuple[str, ...] = ("t", *pmsm.STATE_NAMES, "t_e", "t_load", "u_d", "u_q")
     estimate_sets = ESTIMATE_SETS
@@ -33,8 +38,18 @@ class PmsmAdapter:
         return (0.0, 0.0, self.sc.plant.initial_speed_rpm * RPM, 0.0)
 
     def stepper(self) -> Callable[..., Any]:
-        return pmsm.make_stepper(self.params, self.sc.run.control_period_s,
-                                 self.sc.plant.substeps)
+        dt, n = self.sc.run.control_period_s, self.sc.plant.substeps
+        bridge = pmsm.make_stepper(self.params, dt, n)
+        if self.sc.plant.safe_state != "open":
+            return bridge
+        diodes = pmsm_open.make_open_stepper(self.params, self.v_dc, dt, n)
+
+        def step(x: tuple[float, ...], u: tuple[float, float, float]) -> Any:
+            if u[0] != u[0]:  # NaN: the open bridge
+                return diodes(x, u[2])
+            return bridge(x, u)  # type: ignore[arg-type]
+
+        return step
 
     def angle_speed(self, x: tuple[float, ...]) -> tuple[float, float]:
         return x[pmsm.THETA_M], x[pmsm.OMEGA_M]
@@ -47,7 +62,7 @@ class PmsmAdapter:
         return (ua, ub), sat
 
     def outputs_off(self) -> tuple[float, ...]:
-        return (0.0, 0.0)
+        return OPEN if self.sc.plant.safe_state == "open" else (0.0, 0.0)
 
     def full_input(self, u: tuple[float, ...], t_load: float) -> tuple[float, ...]:
         return (u[0], u[1], t_load)
@@ -55,6 +70,9 @@ class PmsmAdapter:
     def trace_row(self, t: float, x: tuple[float, ...], u: tuple[float, ...],
                   t_load: float) -> tuple[float, ...]:
         p = self.params
+        if u[0] != u[0]:  # the open bridge: the voltage its diodes apply at this instant
+            u_d, u_q = pmsm_open.open_voltage(p, self.v_dc, x, t_load)  # type: ignore[arg-type]
+            return (t, *x, pmsm.torque(x[0], x[1], p), t_load, u_d, u_q)
         th = p.n_p * x[pmsm.THETA_M]
         c, s = math.cos(th), math.sin(th)
         return (t, *x, pmsm.torque(x[0], x[1], p), t_load, u[0] * c + u[1] * s,

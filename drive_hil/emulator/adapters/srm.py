@@ -47,6 +47,8 @@ class SrmAdapter:
         return clipped, clipped != (u_a, u_b, u_c)
 
     def outputs_off(self) -> tuple[float, ...]:
+        if self.sc.plant.safe_state == "short":  # the zero-voltage freewheeling loop
+            return (0.0, 0.0, 0.0)
         return (-self.v_dc, -self.v_dc, -self.v_dc)
 
     def full_input(self, u: tuple[float, ...], t_load: float) -> tuple[float, ...]:
