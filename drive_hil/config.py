@@ -18,6 +18,7 @@ __all__ = [
     "ControllerConfig",
     "CriteriaConfig",
     "EstimateConfig",
+    "InverterConfig",
     "LoadConfig",
     "MotorConfig",
     "PlantConfig",
@@ -156,8 +157,34 @@ class PlantConfig:
 
 
 @dataclass(frozen=True)
+class InverterConfig:
+    """``[inverter]``: the bridge's switching, averaged over the PWM period (all zero: the
+    ideal bridge). A phase's error voltage depends on the sign of its current
+    (:func:`drive_hil.emulator.inverter.leg_error`)."""
+
+    #: the blanking time between a leg's two switches [s] (the two-level bridge; the SRM's
+    #: asymmetric half bridges need none, and refuse it)
+    dead_time_s: float = field(default=0.0, metadata=nonneg())
+    #: the PWM carrier [Hz]: dead time costs dead_time_s x pwm_hz x v_dc per phase
+    pwm_hz: float = field(default=10000.0, metadata=positive())
+    #: forward drops of a conducting switch and diode [V]
+    v_switch_drop: float = field(default=0.0, metadata=nonneg())
+    v_diode_drop: float = field(default=0.0, metadata=nonneg())
+
+    @property
+    def ideal(self) -> bool:
+        return self.dead_time_s == 0 and self.v_switch_drop == 0 and self.v_diode_drop == 0
+
+
+@dataclass(frozen=True)
 class LoadConfig:
-    kind: str = field(default="none", metadata=choice("none", "constant", "step", "random"))
+    """``[load]``: an active torque of time (none, constant, step, random: it can drive a
+    stopped rotor backwards) or a passive load of the speed (friction: Coulomb plus viscous;
+    fan: k omega^2 against the rotation), which only resists
+    (:mod:`drive_hil.emulator.plant.mechanics`)."""
+
+    kind: str = field(default="none", metadata=choice("none", "constant", "step", "random",
+                                                      "friction", "fan"))
     #: constant and step: the torque [N m]; step: applied from start_s on
     torque_nm: float = 0.0
     start_s: float = field(default=0.0, metadata=nonneg())
@@ -167,6 +194,15 @@ class LoadConfig:
     mean_nm: float = 0.0
     bound_nm: float = field(default=0.0, metadata=nonneg())
     hold_s: float = field(default=0.01, metadata=positive())
+    #: friction: the Coulomb level T_c [N m] and the viscous coefficient B_v [N m s/rad]
+    coulomb_nm: float = field(default=0.0, metadata=nonneg())
+    viscous_nms: float = field(default=0.0, metadata=nonneg())
+    #: fan: T = fan_k omega^2 against the rotation [N m s^2/rad^2]
+    fan_k: float = field(default=0.0, metadata=nonneg())
+
+    @property
+    def passive(self) -> bool:
+        return self.kind in ("friction", "fan")
 
 
 @dataclass(frozen=True)
@@ -239,6 +275,7 @@ class Scenario:
     run: RunConfig = field(default_factory=RunConfig)
     motor: MotorConfig = field(default_factory=MotorConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
+    inverter: InverterConfig = field(default_factory=InverterConfig)
     load: LoadConfig = field(default_factory=LoadConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)

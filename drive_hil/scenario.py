@@ -306,6 +306,13 @@ def _cross_check(sc: Scenario) -> None:
         if sc.plant.v_dc > v_wire + 1e-9:
             raise ConfigError(f"plant.v_dc {sc.plant.v_dc:g} is beyond what DcLinkVoltage "
                               f"carries ({v_wire:g} V)")
+    inv = sc.inverter
+    if inv.dead_time_s * inv.pwm_hz >= 0.5:
+        raise ConfigError(f"inverter.dead_time_s {inv.dead_time_s:g} is half a PWM period "
+                          f"or more at inverter.pwm_hz {inv.pwm_hz:g}")
+    if inv.dead_time_s > 0 and not motors.get(sc.motor.kind).dead_time:
+        raise ConfigError(f"inverter.dead_time_s: the {sc.motor.kind} motor's bridge has no "
+                          "dead time (each leg is one switch and one diode); leave it 0")
     for msg, signal in ((proto.status, "SimTime"), (proto.encoder, "SampleTime")):
         if signal in msg.limits and r.duration_s > msg.limits[signal][1] + 1e-9:
             raise ConfigError(f"run.duration_s {r.duration_s:g} is beyond what {signal} "

@@ -343,8 +343,11 @@ def test_sensor_faults_report_what_the_controller_did() -> None:
                  'probability=0.05}]'])
     (entry,) = rep["faults"]
     reaction = entry["controller_reaction"]
-    # drive-hil's controller answers a sample it cannot trust with its outputs off
-    assert reaction["safe_answer"] > 0.8 * sum(reaction.values()), reaction
+    # in lockstep drive-hil's controller ignores a spoiled frame and waits: the emulator
+    # offers the sample again, and the genuine one gets its normal answer
+    assert reaction == {"normal_answer": sum(reaction.values())} and reaction, reaction
+    assert rep["emulator"]["commands"]["reoffers"] >= sum(reaction.values())
+    assert rep["emulator"]["commands"]["output_disabled"] == 0
     assert entry["detected"] == entry["injected"] > 0
 
 

@@ -90,6 +90,10 @@ def compiled_cannot_run(node: EmulatorNode) -> str:
 
     if node.sc.motor.kind not in ("pmsm", "srm"):
         return f"the compiled engine has no {node.sc.motor.kind} plant"
+    if not node.sc.inverter.ideal:
+        return "dead time or device drops (the Python engine models them)"
+    if node.sc.load.passive:
+        return f"a passive load ({node.sc.load.kind}: the Python engine models it)"
     if type(node.clock) is not MonotonicClock:
         return "an injected clock (the compiled engine keeps the host's monotonic clock)"
     if not isinstance(node.link, McastLink | SocketcanLink):

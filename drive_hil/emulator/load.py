@@ -7,10 +7,21 @@ import math
 import numpy as np
 
 from drive_hil.config import LoadConfig
+from drive_hil.emulator.plant.mechanics import PassiveLoad
+
+
+def passive_load(cfg: LoadConfig) -> PassiveLoad | None:
+    """The passive load of a :class:`LoadConfig` (friction, fan), else None."""
+    if cfg.kind == "friction":
+        return PassiveLoad(coulomb_nm=cfg.coulomb_nm, viscous_nms=cfg.viscous_nms)
+    if cfg.kind == "fan":
+        return PassiveLoad(fan_k=cfg.fan_k)
+    return None
 
 
 class LoadProfile:
-    """T_L(t) for a :class:`LoadConfig`: none, constant, step at start_s, or random.
+    """The active load T_L(t) for a :class:`LoadConfig`: none, constant, step at start_s, or
+    random (0 for a passive load: it lives in the plant, :func:`passive_load`).
 
     random: piecewise constant, a new value drawn uniformly from mean_nm +- bound_nm every
     hold_s between start_s and end_s (the seed-000 load test), reproducible from ``seed``.
@@ -27,7 +38,7 @@ class LoadProfile:
 
     def __call__(self, t: float) -> float:
         c = self.cfg
-        if c.kind == "none" or t >= c.end_s:
+        if c.kind in ("none", "friction", "fan") or t >= c.end_s:  # passive: in the plant
             return 0.0
         if c.kind == "constant":
             return c.torque_nm

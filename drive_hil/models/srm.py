@@ -31,8 +31,10 @@ class SrmParams:
     """SRM parameters, SI units. The seed gives no numbers; this is a 6/4 machine of about
     4 kW sized to carry the seed's 40 N m peak load with margin:
 
-    - inductance from 10 mH (unaligned) to 60 mH (aligned): psi_s a0 = 35 mH, psi_s a1 = 25 mH
-      give the fundamental; a2, a3 flatten the profile near the poles as a real 6/4 does;
+    - inductance from 6.16 mH (unaligned) to 58.24 mH (aligned): psi_s a0 = 35 mH and
+      psi_s a1 = 25 mH give the fundamental (10 to 60 mH alone); a2 and a3 lower the
+      unaligned end by 3.85 mH and the aligned end by 1.75 mH, a sharper unaligned minimum
+      (psi_s (a0 -+ a1 - a2 -+ a3) at the two positions);
     - peak dL/dtheta = n_r psi_s (a1 + ...) about 0.1 H/rad, so 40 N m needs about 28 A in one
       phase at the best angle and 45 A across a commutation: i_max 60 A is the margin;
     - r 0.3 ohm, v_dc 200 V (back EMF dL/dtheta omega I is 140 V at 28 A and 50 rad/s);

@@ -105,6 +105,8 @@ class MotorKind:
     #: v_dc -> the largest phase voltage its inverter applies, which a command must be able
     #: to carry on the wire (a v_dc beyond is refused); None: the kind does not say
     max_phase_voltage: Callable[[float], float] | None = None
+    #: whether its bridge's legs need a dead time (inverter.dead_time_s); else it is refused
+    dead_time: bool = True
     #: the datasheet (drive-hil describe): parameter -> (symbol, unit, meaning)
     units: dict[str, tuple[str, str, str]] = field(default_factory=dict)
     #: the datasheet's conventions: angle zero, axes, transforms, what the wire's signals mean

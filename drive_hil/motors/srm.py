@@ -149,6 +149,7 @@ KIND = register(MotorKind(
     name="srm",
     # three asymmetric half bridges: each phase switched to +-v_dc
     max_phase_voltage=lambda v_dc: v_dc,
+    dead_time=False,  # each leg is one switch and one diode: nothing to blank
     description="3-phase 6/4 switched reluctance motor, seed 000 (commutators, "
                 "feedback-linearizing control, five adaptive update laws)",
     table=SrmTable,

@@ -8,9 +8,19 @@ from typing import Any
 
 from drive_hil.config import Scenario
 from drive_hil.emulator.adapters import PHASE_INDEX
+from drive_hil.emulator.inverter import asymmetric_error
+from drive_hil.emulator.load import passive_load
 from drive_hil.emulator.plant import srm
+from drive_hil.emulator.plant.mechanics import make_passive_stepper
 from drive_hil.models.srm import DRIFTABLE, ESTIMATE_SETS
 from drive_hil.units import RPM
+
+
+def _diodes(x: list[float]) -> None:
+    """The asymmetric bridges' diodes at a substep's end: no current below zero."""
+    for k in range(3):
+        if x[k] < 0.0:
+            x[k] = 0.0
 
 
 class SrmAdapter:
@@ -32,8 +42,32 @@ class SrmAdapter:
         return (0.0, 0.0, 0.0, self.sc.plant.initial_speed_rpm * RPM, 0.0)
 
     def stepper(self) -> Callable[..., Any]:
-        return srm.make_stepper(self.params, self.sc.run.control_period_s,
-                                self.sc.plant.substeps)
+        dt, n = self.sc.run.control_period_s, self.sc.plant.substeps
+        inv = self.sc.inverter
+        load = passive_load(self.sc.load)
+
+        def plant(dt: float, n: int) -> Callable[..., Any]:
+            if load is None:
+                return srm.make_stepper(self.params, dt, n)
+            return make_passive_stepper(srm.derivatives, self.params, srm.OMEGA, srm.THETA,
+                                        load, dt, n, post=_diodes)
+
+        if inv.ideal:
+            return plant(dt, n)
+        # device drops, averaged over the PWM period, by the current's sign at each substep
+        one = plant(dt / n, 1)
+        v_dc, v_sw, v_d = self.v_dc, inv.v_switch_drop, inv.v_diode_drop
+        rng = range(n)
+
+        def step(x: tuple[float, ...], u: tuple[float, ...]) -> tuple[float, ...]:
+            u1, u2, u3, tl = u
+            for _ in rng:
+                x = one(x, (u1 + asymmetric_error(x[0], u1, v_dc, v_sw, v_d),
+                            u2 + asymmetric_error(x[1], u2, v_dc, v_sw, v_d),
+                            u3 + asymmetric_error(x[2], u3, v_dc, v_sw, v_d), tl))
+            return x
+
+        return step
 
     def angle_speed(self, x: tuple[float, ...]) -> tuple[float, float]:
         return x[srm.THETA], x[srm.OMEGA]

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from drive_hil.emulator.plant.mechanics import PassiveLoad
 from drive_hil.models.pmsm import PmsmParams
 
 #: the phases' axes in the stationary frame; amplitude-invariant Clarke of the terminal
@@ -45,6 +46,8 @@ ZERO_A = 1e-9
 CROSSING_A = 1e-12
 #: and a terminal voltage's or the back-EMF's reaching a rail, to this [V]
 CROSSING_V = 1e-9
+#: and a speed's reaching zero [rad/s], or a stuck rotor's breaking away [N m]
+CROSSING_M = 1e-12
 #: zero crossings located within one substep, at most (then the substep ends as it is)
 MAX_EVENTS = 8
 #: regula-falsi iterations per crossing, at most
@@ -55,12 +58,14 @@ Modes = list[int]
 
 
 class _Machine:
-    """Seed 001's machine constants bound once, and the bridge's DC link."""
+    """Seed 001's machine constants bound once, the bridge's DC link, and a passive load on
+    the shaft (:mod:`drive_hil.emulator.plant.mechanics`) or None."""
 
-    __slots__ = ("b", "dl", "ij", "ild", "ilq", "kt", "l_d", "l_q", "n_p", "psi", "r_s",
-                 "v_dc")
+    __slots__ = ("b", "dl", "ij", "ild", "ilq", "kt", "l_d", "l_q", "load", "n_p", "psi",
+                 "r_s", "v_dc")
 
-    def __init__(self, p: PmsmParams, v_dc: float) -> None:
+    def __init__(self, p: PmsmParams, v_dc: float, load: PassiveLoad | None = None) -> None:
+        self.load = load
         self.n_p, self.r_s, self.l_d, self.l_q = float(p.n_p), p.r_s, p.l_d, p.l_q
         self.psi, self.b = p.psi_m, p.b
         self.ild, self.ilq, self.ij = 1.0 / p.l_d, 1.0 / p.l_q, 1.0 / p.j
@@ -88,8 +93,7 @@ def _derivative(m: _Machine, i_d: float, i_q: float, w: float, th: float, tl: fl
             sum_x += v_dc * EX[k]
             sum_y += v_dc * EY[k]
     if nfree == 3:  # every phase at zero and blocked (a located event ends it)
-        dw = (m.kt * (m.psi + m.dl * i_d) * i_q - tl - m.b * w) * m.ij
-        return 0.0, 0.0, dw, 0.0, we * m.psi
+        return 0.0, 0.0, _dw(m, i_d, i_q, w, tl, modes), 0.0, we * m.psi
     ua = TWO_THIRDS * sum_x
     ub = TWO_THIRDS * sum_y
     u_d = ua * c + ub * s
@@ -108,8 +112,35 @@ def _derivative(m: _Machine, i_d: float, i_q: float, w: float, th: float, tl: fl
         u_q += du_q
         di_d += du_d * m.ild
         di_q += du_q * m.ilq
-    dw = (m.kt * (m.psi + m.dl * i_d) * i_q - tl - m.b * w) * m.ij
-    return di_d, di_q, dw, u_d, u_q
+    return di_d, di_q, _dw(m, i_d, i_q, w, tl, modes), u_d, u_q
+
+
+def _dw(m: _Machine, i_d: float, i_q: float, w: float, tl: float, modes: Modes) -> float:
+    """domega/dt: the machine's torque against the load (and the passive load in the
+    mechanical mode modes[3]: +1, -1, or 0 stuck)."""
+    if m.load is None:
+        return (m.kt * (m.psi + m.dl * i_d) * i_q - tl - m.b * w) * m.ij
+    if modes[3] == 0:
+        return 0.0
+    return (m.kt * (m.psi + m.dl * i_d) * i_q - tl - m.load.torque(w, modes[3])
+            - m.b * w) * m.ij
+
+
+def _drive_torque(m: _Machine, x: State, tl: float) -> float:
+    """The machine's torque minus the active load and its own friction, at x."""
+    return m.kt * (m.psi + m.dl * x[0]) * x[1] - tl - m.b * x[2]
+
+
+def _mechanical_mode(m: _Machine, x: State, tl: float) -> int:
+    if x[2] > 0.0:
+        return 1
+    if x[2] < 0.0:
+        return -1
+    t = _drive_torque(m, x, tl)
+    assert m.load is not None
+    if abs(t) <= m.load.coulomb_nm:
+        return 0
+    return 1 if t > 0.0 else -1
 
 
 def _hold_voltage(m: _Machine, g_d: float, g_q: float, di_d: float, di_q: float, we: float,
@@ -227,12 +258,18 @@ def _settle(m: _Machine, x: State, modes: Modes) -> State:
     return y
 
 
-def _guard(m: _Machine, x: State, modes: Modes, event: int) -> float:
+def _guard(m: _Machine, x: State, modes: Modes, event: int, tl: float) -> float:
     """The event function of ``event`` at state x, positive while the modes hold: 0-2 a
     conducting phase's current (times its sign), 3 and 4 the blocked phase's terminal
-    voltage against 0 and v_dc, 5 v_dc against the line-to-line back-EMF (all blocked)."""
+    voltage against 0 and v_dc, 5 v_dc against the line-to-line back-EMF (all blocked);
+    with a passive load 6 the speed (times its sign) and 7 a stuck rotor's margin."""
     if event < 3:
         return _phase_currents(m, x)[event] * modes[event]
+    if event == 6:
+        return modes[3] * x[2]
+    if event == 7:
+        assert m.load is not None
+        return m.load.coulomb_nm - abs(_drive_torque(m, x, tl))
     if event == 5:
         return m.v_dc - _emf_spread(m, x[2], x[3])[0]
     free = 0 if modes[0] == 0 else (1 if modes[1] == 0 else 2)
@@ -250,16 +287,16 @@ def _locate(m: _Machine, x: State, h: float, tl: float, modes: Modes, event: int
             g_end: float) -> float:
     """The time within [0, h] at which ``event``'s guard reaches zero (Illinois regula
     falsi on RK4 steps from x; the guard is positive at x and ``g_end`` < 0 after h)."""
-    g_a = _guard(m, x, modes, event)
+    g_a = _guard(m, x, modes, event, tl)
     if g_a <= 0.0:
         return 0.0
-    tol = CROSSING_A if event < 3 else CROSSING_V
+    tol = CROSSING_A if event < 3 else (CROSSING_V if event < 6 else CROSSING_M)
     a, b, g_b = 0.0, h, g_end
     side = 0
     t = h
     for _ in range(MAX_ITER):
         t = (a * g_b - b * g_a) / (g_b - g_a)
-        g_t = _guard(m, _rk4(m, x, t, tl, modes, None), modes, event)
+        g_t = _guard(m, _rk4(m, x, t, tl, modes, None), modes, event, tl)
         if -tol < g_t < tol:
             break
         if g_t > 0.0:
@@ -275,14 +312,21 @@ def _locate(m: _Machine, x: State, h: float, tl: float, modes: Modes, event: int
     return t
 
 
-def _events(modes: Modes) -> tuple[int, ...]:
+def _events(m: _Machine, modes: Modes) -> tuple[int, ...]:
     """The guards that the modes have: each conducting current; the blocked phase's
-    terminal within 0..v_dc; with all blocked, the line-to-line back-EMF within v_dc."""
+    terminal within 0..v_dc; with all blocked, the line-to-line back-EMF within v_dc; with
+    a passive load, the speed's sign or a stuck rotor's margin."""
     nfree = (modes[0] == 0) + (modes[1] == 0) + (modes[2] == 0)
+    out: tuple[int, ...]
     if nfree == 3:
-        return (5,)
-    out = tuple(k for k in range(3) if modes[k] != 0)
-    return (*out, 3, 4) if nfree == 1 else out
+        out = (5,)
+    else:
+        out = tuple(k for k in range(3) if modes[k] != 0)
+        if nfree == 1:
+            out = (*out, 3, 4)
+    if m.load is not None:
+        out = (*out, 6 if modes[3] != 0 else 7)
+    return out
 
 
 def _substep(m: _Machine, x: State, h: float, tl: float, modes: Modes,
@@ -294,8 +338,8 @@ def _substep(m: _Machine, x: State, h: float, tl: float, modes: Modes,
         xn = _rk4(m, x, remaining, tl, modes, None)
         first, t_first = -1, remaining
         if n_event < MAX_EVENTS:
-            for event in _events(modes):
-                g = _guard(m, xn, modes, event)
+            for event in _events(m, modes):
+                g = _guard(m, xn, modes, event, tl)
                 if g < 0.0:
                     t = _locate(m, x, remaining, tl, modes, event, g)
                     if first < 0 or t < t_first:
@@ -313,6 +357,11 @@ def _substep(m: _Machine, x: State, h: float, tl: float, modes: Modes,
         if first < 3:  # a current reached zero: its phase blocks (or reverses)
             modes[first] = 0
             x = _settle(m, x, modes)
+        elif first == 6:  # the speed reached zero: the rotor stops there
+            x = (x[0], x[1], 0.0, x[3])
+            modes[3] = _mechanical_mode(m, x, tl)
+        elif first == 7:  # the drive passed the Coulomb level: the rotor breaks away
+            modes[3] = 1 if _drive_torque(m, x, tl) > 0.0 else -1
         elif first == 5:  # the line-to-line back-EMF reached v_dc: that pair conducts
             _, kmax, kmin = _emf_spread(m, x[2], x[3])
             modes[kmax] = -1
@@ -325,16 +374,19 @@ def _substep(m: _Machine, x: State, h: float, tl: float, modes: Modes,
     return x
 
 
-def make_open_stepper(p: PmsmParams, v_dc: float, dt: float, substeps: int
-                      ) -> Callable[..., State]:
+def make_open_stepper(p: PmsmParams, v_dc: float, dt: float, substeps: int,
+                      load: PassiveLoad | None = None) -> Callable[..., State]:
     """``step(x, t_load, energy=None)``: one control period of the machine behind the open
-    bridge, in ``substeps`` RK4 substeps with the zero crossings located."""
-    m = _Machine(p, v_dc)
+    bridge, in ``substeps`` RK4 substeps with the zero crossings located; ``load`` a passive
+    load on the shaft (``t_load`` is then the active part)."""
+    m = _Machine(p, v_dc, load)
     h = dt / substeps
     rng = range(substeps)
 
     def step(x: State, tl: float, energy: list[float] | None = None) -> State:
         modes = _modes_of(m, x)
+        if load is not None:
+            modes.append(_mechanical_mode(m, x, tl))
         x = _settle(m, x, modes)
         for _ in rng:
             x = _substep(m, x, h, tl, modes, energy)
