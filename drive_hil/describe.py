@@ -72,6 +72,12 @@ def datasheet(sc: Scenario) -> dict[str, Any]:
             "command_resolution_v": volt["resolution"],
             "trip_current_a": sc.plant.max_current_a,
             "trip_speed_rpm": sc.plant.max_speed_rpm,
+            # OutputEnable = 0 and the safe state: "open" (every switch off) or "short"
+            "outputs_off": sc.plant.safe_state,
+            "dead_time_s": sc.inverter.dead_time_s,
+            "pwm_hz": sc.inverter.pwm_hz,
+            "v_switch_drop_v": sc.inverter.v_switch_drop,
+            "v_diode_drop_v": sc.inverter.v_diode_drop,
         },
         "sensors": {
             "encoder_counts_per_turn": p.encoder_counts,

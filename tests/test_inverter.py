@@ -92,3 +92,68 @@ def test_the_compiled_engine_leaves_switching_losses_to_the_python_one() -> None
     sc = load_scenario("scenarios/pmsm_known.toml", ["inverter.dead_time_s=1e-6"])
     why = compiled_cannot_run(SimpleNamespace(sc=sc))  # type: ignore[arg-type]
     assert why == "dead time or device drops (the Python engine models them)"
+
+
+# ---------------------------------------------------------------- trips inside the period
+
+def _peaks_by_hand(adapter: object, x: tuple[float, ...], u: tuple[float, ...], n: int,
+                   currents: object) -> tuple[float, float]:
+    """The largest |phase current| and |speed| at the ends of n single substeps."""
+    one = adapter.__class__(adapter.sc)  # type: ignore[attr-defined]
+    one.sc = dataclasses.replace(one.sc, plant=dataclasses.replace(one.sc.plant, substeps=1),
+                                 run=dataclasses.replace(one.sc.run, control_period_s=(
+                                     one.sc.run.control_period_s / n)))
+    step = one.stepper()
+    i_peak = w_peak = 0.0
+    for _ in range(n):
+        x = step(x, u)
+        i_peak = max(i_peak, *(abs(v) for v in currents(x)))  # type: ignore[operator]
+        w_peak = max(w_peak, abs(one.angle_speed(x)[1]))
+    return i_peak, w_peak
+
+
+@pytest.mark.parametrize("kind", ["pmsm", "srm"])
+def test_the_trips_see_the_peak_inside_the_period(kind: str) -> None:
+    """A 2 ms period at speed: the phase currents swing inside it. The adapter's peak is the
+    largest value at the substeps' ends (as single substeps give it), at least the period
+    end's, and the compiled plant reports the same figures bit for bit."""
+    from drive_hil.emulator.engine import compiled_module, plant_params
+
+    cls, scenario = (PmsmAdapter, "pmsm_known") if kind == "pmsm" else (SrmAdapter, "srm_load")
+    sc = load_scenario(f"scenarios/{scenario}.toml", ["run.control_period_s=2e-3",
+                                                      "plant.substeps=16",
+                                                      "plant.initial_speed_rpm=1500"])
+    a = cls(sc)
+    if kind == "pmsm":
+        x: tuple[float, ...] = (0.0, 3.0, 1500 * 2 * 3.141592653589793 / 60, 0.2)
+        u: tuple[float, ...] = (20.0, -40.0, 0.0)
+    else:
+        x = (5.0, 0.0, 2.0, 150.0, 0.1)
+        u = (50.0, 30.0, -200.0, 0.0)
+    y = a.stepper()(x, u)
+    end = max(abs(v) for v in a.phase_currents(y))
+    assert a.peak[0] >= end and a.peak[0] > 1.0
+    assert tuple(a.peak) == _peaks_by_hand(a, x, u, 16, a.phase_currents)
+    rt = compiled_module()
+    if rt is not None:
+        got, i_peak, w_peak = rt.plant_step(kind, plant_params(kind, a.params), 2e-3, 16, x, u,
+                                            0.0, True)
+        assert got == y and (i_peak, w_peak) == tuple(a.peak)
+
+
+def test_a_peak_inside_the_period_trips_where_the_samples_would_not() -> None:
+    from types import SimpleNamespace
+
+    from drive_hil.emulator.node import EmulatorNode
+
+    entered: list[str] = []
+    node = SimpleNamespace(
+        plant=SimpleNamespace(phase_currents=lambda x: (1.0, -0.5, -0.5),
+                              angle_speed=lambda x: (0.0, 10.0), peak=[31.0, 10.0]),
+        i_max=30.0, w_max=300.0, F=SimpleNamespace(OVERCURRENT=1, OVERSPEED=2),
+        _enter_safe=lambda t, fault, why: entered.append(why))
+    EmulatorNode._trip(node, (0.0,), 0.01)  # type: ignore[arg-type]
+    assert entered == ["phase current 31.0 A above 30.0 A"]
+    node.plant.peak = [29.0, 10.0]
+    EmulatorNode._trip(node, (0.0,), 0.02)  # type: ignore[arg-type]
+    assert len(entered) == 1

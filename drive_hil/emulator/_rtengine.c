@@ -49,10 +49,27 @@ typedef struct {
   double n_r, r, psi_s, a0, a1, a2, a3, pa0, pa1, pa2, pa3, d1, d2, d3, sh1, sh2;
   double v_dc;
   int safe_open; /* PMSM: outputs off opens all six switches (else the zero vector) */
+  /* the last period's largest |phase current| and |speed| at its substeps' ends (trips) */
+  double peak_i, peak_w;
 } Plant;
 
+static const double SQRT3 = 1.7320508075688772;
+
+/* the peaks at a substep's end: the PMSM's phase currents from (i_d, i_q, theta_m) */
+static void pmsm_track(Plant *p, double i_d, double i_q, double w, double th) {
+  double te = p->n_p * th;
+  double c = cos(te), s = sin(te);
+  double alpha = i_d * c - i_q * s, beta = i_d * s + i_q * c;
+  double hb = 0.5 * SQRT3 * beta;
+  double ia = fabs(alpha), ib = fabs(-0.5 * alpha + hb), ic = fabs(-0.5 * alpha - hb);
+  if (ia > p->peak_i) p->peak_i = ia;
+  if (ib > p->peak_i) p->peak_i = ib;
+  if (ic > p->peak_i) p->peak_i = ic;
+  if (fabs(w) > p->peak_w) p->peak_w = fabs(w);
+}
+
 /* drive_hil.emulator.plant.pmsm.make_stepper, operation for operation */
-static void pmsm_step(const Plant *p, double *x, const double *u) {
+static void pmsm_step(Plant *p, double *x, const double *u) {
   double i_d = x[0], i_q = x[1], w = x[2], th = x[3];
   double ua = u[0], ub = u[1], tl = u[2];
   const double n_p = p->n_p, r_s = p->r_s, l_d = p->l_d, l_q = p->l_q, psi = p->psi;
@@ -88,6 +105,7 @@ static void pmsm_step(const Plant *p, double *x, const double *u) {
     i_q += h6 * (b1 + 2.0 * (b2 + b3) + b4);
     w += h6 * (c1 + 2.0 * (c2 + c3) + c4);
     th += h6 * (d1 + 2.0 * (d2 + d3) + w3);
+    pmsm_track(p, i_d, i_q, w, th);
   }
   x[0] = i_d; x[1] = i_q; x[2] = w; x[3] = th;
 }
@@ -370,11 +388,14 @@ static void ob_modes_of(const Plant *p, const double *x, int *modes) {
     modes[k] = (-OB_ZERO_A < cur[k] && cur[k] < OB_ZERO_A) ? 0 : (cur[k] > 0.0 ? 1 : -1);
 }
 
-static void pmsm_open_step(const Plant *p, double *x, double tl) {
+static void pmsm_open_step(Plant *p, double *x, double tl) {
   int modes[3];
   ob_modes_of(p, x, modes);
   ob_settle(p, x, modes);
-  for (int it = 0; it < p->substeps; it++) ob_substep(p, x, p->h, tl, modes);
+  for (int it = 0; it < p->substeps; it++) {
+    ob_substep(p, x, p->h, tl, modes);
+    pmsm_track(p, x[0], x[1], x[2], x[3]);
+  }
 }
 
 /* (u_d, u_q) the open bridge applies at state x (pmsm_open.open_voltage) */
@@ -410,7 +431,7 @@ static void srm_f(const Plant *p, double i1, double i2, double i3, double w, dou
   out[3] = (te - p->b * w - u[3]) * p->ij;
 }
 
-static void srm_step(const Plant *p, double *x, const double *u) {
+static void srm_step(Plant *p, double *x, const double *u) {
   double i1 = x[0], i2 = x[1], i3 = x[2], w = x[3], th = x[4];
   const double h = p->h, h2 = p->h2, h6 = p->h6;
   double k1[4], k2[4], k3[4], k4[4];
@@ -433,11 +454,13 @@ static void srm_step(const Plant *p, double *x, const double *u) {
     i1 = i1 > 0.0 ? i1 : 0.0;
     i2 = i2 > 0.0 ? i2 : 0.0;
     i3 = i3 > 0.0 ? i3 : 0.0;
+    if (i1 > p->peak_i) p->peak_i = i1;
+    if (i2 > p->peak_i) p->peak_i = i2;
+    if (i3 > p->peak_i) p->peak_i = i3;
+    if (fabs(w) > p->peak_w) p->peak_w = fabs(w);
   }
   x[0] = i1; x[1] = i2; x[2] = i3; x[3] = w; x[4] = th;
 }
-
-static const double SQRT3 = 1.7320508075688772;
 
 /* phase currents of the state (PMSM: dq_to_abc at the electrical angle) */
 static void plant_currents(const Plant *p, const double *x, double *i) {
@@ -879,6 +902,7 @@ static void advance(Engine *e, long long period_index) {
   int ni = plant_inputs(&e->plant);
   for (int i = 0; i < ni; i++) full[i] = u[i];
   full[ni] = tl;
+  e->plant.peak_i = e->plant.peak_w = 0.0;
   if (e->plant.motor == MOTOR_SRM) srm_step(&e->plant, e->x, full);
   else if (isnan(full[0])) pmsm_open_step(&e->plant, e->x, tl);
   else pmsm_step(&e->plant, e->x, full);
@@ -1074,6 +1098,9 @@ static PyObject *run_lockstep(Engine *e) {
         if (fabs(cur[1]) > ip) ip = fabs(cur[1]);
         if (fabs(cur[2]) > ip) ip = fabs(cur[2]);
         double sp = fabs(plant_speed(&e->plant, e->x));
+        /* and inside the period before the sample (its substeps' ends) */
+        if (e->plant.peak_i > ip) ip = e->plant.peak_i;
+        if (e->plant.peak_w > sp) sp = e->plant.peak_w;
         if (ip > e->i_max || sp > e->w_max) {
           e->safe = 1;
           int why = ip > e->i_max ? SAFE_OVERCURRENT : SAFE_OVERSPEED;
@@ -1208,6 +1235,9 @@ static PyObject *Engine_run(Engine *e, PyObject *Py_UNUSED(ignored)) {
         if (fabs(cur[1]) > ip) ip = fabs(cur[1]);
         if (fabs(cur[2]) > ip) ip = fabs(cur[2]);
         double sp = fabs(plant_speed(&e->plant, e->x));
+        /* and inside the period before the sample (its substeps' ends) */
+        if (e->plant.peak_i > ip) ip = e->plant.peak_i;
+        if (e->plant.peak_w > sp) sp = e->plant.peak_w;
         if (ip > e->i_max || sp > e->w_max) {
           e->safe = 1;
           int why = ip > e->i_max ? SAFE_OVERCURRENT : SAFE_OVERSPEED;
@@ -1803,7 +1833,9 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
   double dt;
   int substeps;
   double v_dc = 0.0;
-  if (!PyArg_ParseTuple(args, "sOdiOO|d", &motor, &params, &dt, &substeps, &x, &u, &v_dc))
+  int want_peaks = 0;
+  if (!PyArg_ParseTuple(args, "sOdiOO|dp", &motor, &params, &dt, &substeps, &x, &u, &v_dc,
+                        &want_peaks))
     return NULL;
   Plant p;
   memset(&p, 0, sizeof p);
@@ -1845,6 +1877,7 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
   else pmsm_step(&p, xs, us);
   PyObject *out = PyTuple_New(ns);
   for (int i = 0; i < ns; i++) PyTuple_SET_ITEM(out, i, PyFloat_FromDouble(xs[i]));
+  if (want_peaks) return Py_BuildValue("(Ndd)", out, p.peak_i, p.peak_w);
   return out;
 }
 

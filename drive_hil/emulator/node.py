@@ -539,8 +539,13 @@ class EmulatorNode:
         self._send_status(t)
 
     def _trip(self, x: tuple[float, ...], t: float) -> None:
+        """The drive's protection at sample t: the largest phase current and speed at the
+        sample and, where the plant reports them (``peak``), inside the period before it."""
         i_peak = max(abs(v) for v in self.plant.phase_currents(x))
         speed = abs(self.plant.angle_speed(x)[1])
+        inside = getattr(self.plant, "peak", None)
+        if inside is not None and t > 0.0:
+            i_peak, speed = max(i_peak, inside[0]), max(speed, inside[1])
         if i_peak > self.i_max:
             self._enter_safe(t, self.F.OVERCURRENT,
                              f"phase current {i_peak:.1f} A above {self.i_max:.1f} A")

@@ -12,7 +12,7 @@ from drive_hil.emulator.adapters import PHASE_ANGLE
 from drive_hil.emulator.inverter import limit_star_voltage, star_error
 from drive_hil.emulator.load import passive_load
 from drive_hil.emulator.plant import pmsm, pmsm_open
-from drive_hil.emulator.plant.mechanics import PassiveLoad, make_passive_stepper
+from drive_hil.emulator.plant.mechanics import make_passive_stepper
 from drive_hil.models.pmsm import DRIFTABLE, ESTIMATE_SETS
 from drive_hil.models.transforms import dq_to_abc, inverse_park, park
 from drive_hil.units import RPM
@@ -36,52 +36,55 @@ class PmsmAdapter:
         self.base = sc.plant_params()
         self.params = self.base
         self.v_dc = sc.plant.v_dc
+        #: the last period's largest |phase current| [A] and |speed| [rad/s] at its
+        #: substeps' ends (the node's trips look inside the period)
+        self.peak = [0.0, 0.0]
 
     def initial(self) -> tuple[float, ...]:
         return (0.0, 0.0, self.sc.plant.initial_speed_rpm * RPM, 0.0)
 
     def stepper(self) -> Callable[..., Any]:
+        """One control period in ``plant.substeps`` substeps; :attr:`peak` gets the
+        period's largest |phase current| and |speed| at the substeps' ends (the trips)."""
         dt, n = self.sc.run.control_period_s, self.sc.plant.substeps
         load = passive_load(self.sc.load)
-        if self.sc.inverter.ideal:
-            bridge = (pmsm.make_stepper(self.params, dt, n) if load is None
-                      else self._passive(load, dt, n))
-        else:
-            bridge = self._switching_stepper(
-                pmsm.make_stepper(self.params, dt / n, 1) if load is None
-                else self._passive(load, dt / n, 1), n)
-        if self.sc.plant.safe_state != "open":
-            return bridge
-        diodes = pmsm_open.make_open_stepper(self.params, self.v_dc, dt, n, load)
+        one: Callable[..., Any] = (pmsm.make_stepper(self.params, dt / n, 1) if load is None
+               else make_passive_stepper(pmsm.derivatives, self.params, pmsm.OMEGA_M,
+                                         pmsm.THETA_M, load, dt / n, 1))
+        if not self.sc.inverter.ideal:
+            one = self._switching(one)
+        peak, n_p, rng = self.peak, self.params.n_p, range(n)
+        diodes = (pmsm_open.make_open_stepper(self.params, self.v_dc, dt, n, load, peak)
+                  if self.sc.plant.safe_state == "open" else None)
 
         def step(x: tuple[float, ...], u: tuple[float, float, float]) -> Any:
             if u[0] != u[0]:  # NaN: the open bridge
+                assert diodes is not None
                 return diodes(x, u[2])
-            return bridge(x, u)  # type: ignore[arg-type]
+            i_peak = w_peak = 0.0
+            for _ in rng:
+                x = one(x, u)
+                ia, ib, ic = dq_to_abc(x[0], x[1], n_p * x[3])
+                i_peak = max(i_peak, abs(ia), abs(ib), abs(ic))
+                w_peak = max(w_peak, abs(x[2]))
+            peak[0], peak[1] = i_peak, w_peak
+            return x
 
         return step
 
-    def _passive(self, load: PassiveLoad, dt: float, n: int) -> Callable[..., Any]:
-        return make_passive_stepper(pmsm.derivatives, self.params, pmsm.OMEGA_M,
-                                    pmsm.THETA_M, load, dt, n)
-
-    def _switching_stepper(self, one: Callable[..., Any], n: int) -> Callable[..., Any]:
-        """The bridge with dead time and device drops: each of the n substeps (``one``)
-        adds the error voltage of the phase currents' signs at its start (averaged over the
-        PWM period)."""
+    def _switching(self, one: Callable[..., Any]) -> Callable[..., Any]:
+        """A substep of the bridge with dead time and device drops: ``one`` with the error
+        voltage of the phase currents' signs at its start (averaged over the PWM period)."""
         inv, v_dc, p = self.sc.inverter, self.v_dc, self.params
         dead_v = inv.dead_time_s * inv.pwm_hz * v_dc
-        rng = range(n)
 
         def step(x: tuple[float, ...], u: tuple[float, float, float]) -> tuple[float, ...]:
             ua, ub, tl = u
             u_abc = (ua, -0.5 * ua + SQRT3_2 * ub, -0.5 * ua - SQRT3_2 * ub)
-            for _ in rng:
-                i_abc = dq_to_abc(x[pmsm.I_D], x[pmsm.I_Q], p.n_p * x[pmsm.THETA_M])
-                ea, eb = star_error(i_abc, u_abc, v_dc, dead_v, inv.v_switch_drop,
-                                    inv.v_diode_drop)
-                x = one(x, (ua + ea, ub + eb, tl))
-            return x
+            i_abc = dq_to_abc(x[pmsm.I_D], x[pmsm.I_Q], p.n_p * x[pmsm.THETA_M])
+            ea, eb = star_error(i_abc, u_abc, v_dc, dead_v, inv.v_switch_drop,
+                                inv.v_diode_drop)
+            return one(x, (ua + ea, ub + eb, tl))
 
         return step
 

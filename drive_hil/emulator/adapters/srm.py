@@ -37,34 +37,39 @@ class SrmAdapter:
         self.params = self.base
         self.v_dc = sc.plant.v_dc
         self.open: set[int] = set()
+        #: the last period's largest phase current [A] and |speed| [rad/s] at its substeps'
+        #: ends (the node's trips look inside the period)
+        self.peak = [0.0, 0.0]
 
     def initial(self) -> tuple[float, ...]:
         return (0.0, 0.0, 0.0, self.sc.plant.initial_speed_rpm * RPM, 0.0)
 
     def stepper(self) -> Callable[..., Any]:
+        """One control period in ``plant.substeps`` substeps; :attr:`peak` gets the
+        period's largest phase current and |speed| at the substeps' ends (the trips)."""
         dt, n = self.sc.run.control_period_s, self.sc.plant.substeps
         inv = self.sc.inverter
         load = passive_load(self.sc.load)
-
-        def plant(dt: float, n: int) -> Callable[..., Any]:
-            if load is None:
-                return srm.make_stepper(self.params, dt, n)
-            return make_passive_stepper(srm.derivatives, self.params, srm.OMEGA, srm.THETA,
-                                        load, dt, n, post=_diodes)
-
-        if inv.ideal:
-            return plant(dt, n)
-        # device drops, averaged over the PWM period, by the current's sign at each substep
-        one = plant(dt / n, 1)
+        one: Callable[..., Any] = (srm.make_stepper(self.params, dt / n, 1) if load is None
+               else make_passive_stepper(srm.derivatives, self.params, srm.OMEGA, srm.THETA,
+                                         load, dt / n, 1, post=_diodes))
+        ideal = inv.ideal
         v_dc, v_sw, v_d = self.v_dc, inv.v_switch_drop, inv.v_diode_drop
-        rng = range(n)
+        peak, rng = self.peak, range(n)
 
         def step(x: tuple[float, ...], u: tuple[float, ...]) -> tuple[float, ...]:
             u1, u2, u3, tl = u
+            i_peak = w_peak = 0.0
             for _ in rng:
-                x = one(x, (u1 + asymmetric_error(x[0], u1, v_dc, v_sw, v_d),
-                            u2 + asymmetric_error(x[1], u2, v_dc, v_sw, v_d),
-                            u3 + asymmetric_error(x[2], u3, v_dc, v_sw, v_d), tl))
+                if ideal:
+                    x = one(x, u)
+                else:  # device drops, averaged over the PWM period, by the current's sign
+                    x = one(x, (u1 + asymmetric_error(x[0], u1, v_dc, v_sw, v_d),
+                                u2 + asymmetric_error(x[1], u2, v_dc, v_sw, v_d),
+                                u3 + asymmetric_error(x[2], u3, v_dc, v_sw, v_d), tl))
+                i_peak = max(i_peak, x[0], x[1], x[2])
+                w_peak = max(w_peak, abs(x[3]))
+            peak[0], peak[1] = i_peak, w_peak
             return x
 
         return step

@@ -33,6 +33,7 @@ from collections.abc import Callable
 
 from drive_hil.emulator.plant.mechanics import PassiveLoad
 from drive_hil.models.pmsm import PmsmParams
+from drive_hil.models.transforms import dq_to_abc
 
 #: the phases' axes in the stationary frame; amplitude-invariant Clarke of the terminal
 #: voltages: u_alpha_beta = 2/3 sum_k v_k e_k (the zero sequence drives no current)
@@ -375,10 +376,12 @@ def _substep(m: _Machine, x: State, h: float, tl: float, modes: Modes,
 
 
 def make_open_stepper(p: PmsmParams, v_dc: float, dt: float, substeps: int,
-                      load: PassiveLoad | None = None) -> Callable[..., State]:
+                      load: PassiveLoad | None = None, peak: list[float] | None = None
+                      ) -> Callable[..., State]:
     """``step(x, t_load, energy=None)``: one control period of the machine behind the open
     bridge, in ``substeps`` RK4 substeps with the zero crossings located; ``load`` a passive
-    load on the shaft (``t_load`` is then the active part)."""
+    load on the shaft (``t_load`` is then the active part); ``peak`` gets the period's
+    largest |phase current| and |speed| at the substeps' ends."""
     m = _Machine(p, v_dc, load)
     h = dt / substeps
     rng = range(substeps)
@@ -388,8 +391,14 @@ def make_open_stepper(p: PmsmParams, v_dc: float, dt: float, substeps: int,
         if load is not None:
             modes.append(_mechanical_mode(m, x, tl))
         x = _settle(m, x, modes)
+        i_peak = w_peak = 0.0
         for _ in rng:
             x = _substep(m, x, h, tl, modes, energy)
+            ia, ib, ic = dq_to_abc(x[0], x[1], m.n_p * x[3])
+            i_peak = max(i_peak, abs(ia), abs(ib), abs(ic))
+            w_peak = max(w_peak, abs(x[2]))
+        if peak is not None:
+            peak[0], peak[1] = i_peak, w_peak
         return x
 
     return step
