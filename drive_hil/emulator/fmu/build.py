@@ -1,0 +1,157 @@
+"""``python -m drive_hil.emulator.fmu.build OUT.fmu``: drive-hil's PMSM as an FMI 2.0
+co-simulation FMU, built here with the C compiler.
+
+The FMU is the C of ``pmsm_fmu.c`` (the native plant's arithmetic, ``-ffp-contract=off``) and
+a modelDescription.xml written from :data:`VARIABLES` and the defaults of
+:class:`drive_hil.models.pmsm.PmsmParams`. It carries its sources, so fmpy can rebuild it on
+another platform. The FMI headers come with fmpy (``fmpy/c-code``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import uuid
+import zipfile
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+from drive_hil.errors import ConfigError
+from drive_hil.models.pmsm import PmsmParams
+
+MODEL = "drive_hil_pmsm"
+SOURCE = Path(__file__).with_name("pmsm_fmu.c")
+#: a fixed GUID: the FMU's identity, which the binary checks at instantiation
+GUID = str(uuid.uuid5(uuid.NAMESPACE_URL, "https://drive-hil/fmu/pmsm/1"))
+
+_P = PmsmParams()
+#: (name, value reference, causality, variability, unit, start, description); the C's enum
+VARIABLES: tuple[tuple[str, int, str, str, str, float | None, str], ...] = (
+    ("r_s", 0, "parameter", "fixed", "Ohm", _P.r_s, "stator resistance"),
+    ("l_d", 1, "parameter", "fixed", "H", _P.l_d, "d-axis inductance"),
+    ("l_q", 2, "parameter", "fixed", "H", _P.l_q, "q-axis inductance"),
+    ("psi_m", 3, "parameter", "fixed", "Wb", _P.psi_m, "permanent-magnet flux linkage"),
+    ("n_p", 4, "parameter", "fixed", "1", float(_P.n_p), "pole pairs"),
+    ("j", 5, "parameter", "fixed", "kg.m2", _P.j, "rotor inertia"),
+    ("b", 6, "parameter", "fixed", "N.m.s/rad", _P.b, "viscous friction"),
+    ("omega_m0", 7, "parameter", "fixed", "rad/s", 0.0, "initial speed"),
+    ("theta_m0", 8, "parameter", "fixed", "rad", 0.0, "initial angle"),
+    ("u_a", 10, "input", "continuous", "V", 0.0, "phase a voltage to the star point"),
+    ("u_b", 11, "input", "continuous", "V", 0.0, "phase b voltage"),
+    ("u_c", 12, "input", "continuous", "V", 0.0, "phase c voltage"),
+    ("t_load", 13, "input", "continuous", "N.m", 0.0, "load torque"),
+    ("theta_m", 20, "output", "continuous", "rad", None, "mechanical angle"),
+    ("omega_m", 21, "output", "continuous", "rad/s", None, "mechanical speed"),
+    ("i_a", 22, "output", "continuous", "A", None, "phase a current"),
+    ("i_b", 23, "output", "continuous", "A", None, "phase b current"),
+    ("i_c", 24, "output", "continuous", "A", None, "phase c current"),
+    ("t_e", 25, "output", "continuous", "N.m", None, "electromagnetic torque"),
+    ("i_d", 26, "output", "continuous", "A", None, "d-axis current"),
+    ("i_q", 27, "output", "continuous", "A", None, "q-axis current"),
+)
+SUBSTEPS_VR = 100
+
+
+def model_description(params: PmsmParams = _P) -> str:
+    """modelDescription.xml (FMI 2.0, co-simulation) with ``params`` as the start values."""
+    values = dataclasses.asdict(params)
+    rows = []
+    outputs = []
+    for i, (name, vr, causality, variability, unit, start, desc) in enumerate(VARIABLES):
+        if name in values:
+            start = float(values[name])
+        attrs = (f'name="{name}" valueReference="{vr}" causality="{causality}" '
+                 f'variability="{variability}" description={quoteattr(desc)}')
+        if causality == "parameter":
+            attrs += ' initial="exact"'
+        real = f'<Real unit="{unit}"' + (f' start="{start!r}"' if start is not None else "")
+        rows.append(f"    <ScalarVariable {attrs}>\n      {real}/>\n    </ScalarVariable>")
+        if causality == "output":
+            outputs.append(f'      <Unknown index="{i + 2}"/>')  # substeps comes first
+    units = sorted({v[4] for v in VARIABLES})
+    unit_defs = "\n".join(f'    <Unit name="{u}"/>' for u in units)
+    substeps = ('    <ScalarVariable name="substeps" valueReference="100" causality="parameter"'
+                ' variability="fixed" initial="exact" description="RK4 steps per doStep">\n'
+                '      <Integer start="2"/>\n    </ScalarVariable>')
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="2.0" modelName="{MODEL}" guid="{{{GUID}}}"
+  description="drive-hil's PMSM (seed 001: Kim, Baik, Joo, Youn), the native plant's RK4"
+  generationTool="drive-hil" variableNamingConvention="flat" numberOfEventIndicators="0">
+  <CoSimulation modelIdentifier="{MODEL}" canHandleVariableCommunicationStepSize="true"
+    canBeInstantiatedOnlyOncePerProcess="false" canNotUseMemoryManagementFunctions="true">
+    <SourceFiles>
+      <File name="pmsm_fmu.c"/>
+    </SourceFiles>
+  </CoSimulation>
+  <UnitDefinitions>
+{unit_defs}
+  </UnitDefinitions>
+  <DefaultExperiment startTime="0" stepSize="1e-4"/>
+  <ModelVariables>
+{substeps}
+{chr(10).join(rows)}
+  </ModelVariables>
+  <ModelStructure>
+    <Outputs>
+{chr(10).join(outputs)}
+    </Outputs>
+    <InitialUnknowns>
+{chr(10).join(outputs)}
+    </InitialUnknowns>
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def fmi_headers() -> Path:
+    """fmpy's FMI 2.0 headers (the [fmu] extra)."""
+    try:
+        import fmpy
+    except ImportError as exc:
+        raise ConfigError("building the reference FMU needs fmpy: pip install "
+                          "'drive-hil[fmu]'") from exc
+    return Path(fmpy.__file__).parent / "c-code"
+
+
+def build(out: str | Path, params: PmsmParams = _P, cc: str | None = None) -> Path:
+    """Compile the reference FMU into ``out`` (a .fmu file) and return its path."""
+    out = Path(out)
+    compiler = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not compiler:
+        raise ConfigError("building the reference FMU needs a C compiler (cc)")
+    with tempfile.TemporaryDirectory() as tmp:
+        lib = Path(tmp) / f"{MODEL}.so"
+        cmd = [compiler, "-shared", "-fPIC", "-O2", "-ffp-contract=off", "-fno-fast-math",
+               "-std=gnu11", f'-DDRIVE_HIL_FMU_GUID="{{{GUID}}}"', f"-I{fmi_headers()}",
+               str(SOURCE), "-o", str(lib), "-lm"]
+        r = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if r.returncode != 0:
+            raise ConfigError(f"the reference FMU did not compile: {r.stderr.strip()}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr("modelDescription.xml", model_description(params))
+            z.write(lib, f"binaries/linux64/{MODEL}.so")
+            z.write(SOURCE, "sources/pmsm_fmu.c")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m drive_hil.emulator.fmu.build",
+                                 description=__doc__)
+    ap.add_argument("out", type=Path, help="the .fmu file to write")
+    args = ap.parse_args(argv)
+    try:
+        print(build(args.out))
+    except ConfigError as exc:
+        print(f"drive-hil: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
