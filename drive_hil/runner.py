@@ -587,6 +587,7 @@ def run_scenario(sc: Scenario, spec: BusSpec, out: Path, sets: list[str], lan: b
     prepare_out(out, sc)
     host_realtime.check(sc)
     requested_engine()  # a wrong DRIVE_HIL_ENGINE is one line before any node starts
+    motors.get(sc.motor.kind).check_plant(sc)  # an FMU's mapping, likewise
     # a bus that cannot be opened is the nodes' reason in one line, before any node starts;
     # and an axis another emulator runs on is refused before a node of ours talks on it
     check_axis_free(sc, spec, _link(sc, spec, lan, "emulator"))

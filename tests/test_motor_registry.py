@@ -193,7 +193,8 @@ def test_a_registered_kind_checks_its_table(dc_kind: Any) -> None:
 
 
 def test_unknown_kinds_and_duplicates_are_errors(dc_kind: Any) -> None:
-    with pytest.raises(ConfigError, match=r"motor\.kind: 'bldc' is not one of pmsm, srm, dc"):
+    with pytest.raises(ConfigError,
+                       match=r"motor\.kind: 'bldc' is not one of fmu, pmsm, srm, dc"):
         scenario_from_dict({"motor": {"kind": "bldc"}})
     with pytest.raises(ConfigError, match="registered already"):
         motors.register(dataclasses.replace(dc_kind, description="another"))

@@ -107,6 +107,9 @@ class MotorKind:
     max_phase_voltage: Callable[[float], float] | None = None
     #: whether its bridge's legs need a dead time (inverter.dead_time_s); else it is refused
     dead_time: bool = True
+    #: what the orchestrating process checks of the plant before any node starts (a plant
+    #: of files: an FMU's mapping), ``"module:attr"`` loaded on use, or None
+    preflight: str | Callable[[Scenario], None] | None = None
     #: the datasheet (drive-hil describe): parameter -> (symbol, unit, meaning)
     units: dict[str, tuple[str, str, str]] = field(default_factory=dict)
     #: the datasheet's conventions: angle zero, axes, transforms, what the wire's signals mean
@@ -116,6 +119,11 @@ class MotorKind:
         """The plant adapter of ``sc`` (its module imported on first use)."""
         factory: PlantFactory = resolve(self.plant, f"motor kind {self.name}: plant")
         return factory(sc)
+
+    def check_plant(self, sc: Scenario) -> None:
+        """The kind's preflight (ConfigError: one line, before any node starts)."""
+        if self.preflight is not None:
+            resolve(self.preflight, f"motor kind {self.name}: preflight")(sc)
 
     def make_stage(self, sc: Scenario) -> ControlStage:
         """The control stage of ``sc`` (its module imported on first use)."""

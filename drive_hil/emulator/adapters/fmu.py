@@ -1,0 +1,227 @@
+"""A motor handed over as an FMU (FMI 2.0 co-simulation), behind the PMSM's two-level bridge,
+as the emulator node drives it. fmpy (the ``[fmu]`` extra) loads and steps it. docs/fmu.md.
+
+The FMU holds its own state. The adapter's state is what the FMU's outputs say:
+(i_d, i_q, omega_m, theta_m), with the currents in the rotor frame of the machine's pole
+pairs. The sensors read the FMU's phase currents, angle and speed as it gives them. One
+``doStep`` covers each control period, with the command held.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import math
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from drive_hil.config import Scenario
+from drive_hil.emulator.inverter import limit_star_voltage
+from drive_hil.emulator.plant import pmsm
+from drive_hil.errors import ConfigError
+from drive_hil.models.fmu import BUILTIN, FmuParams
+from drive_hil.models.pmsm import ESTIMATE_SETS
+from drive_hil.models.transforms import abc_to_dq, inverse_clarke
+from drive_hil.units import RPM
+
+#: the units a mapped variable may declare (where it declares one)
+UNITS = {"u_a": "V", "u_b": "V", "u_c": "V", "t_load": "N.m", "theta_m": "rad",
+         "omega_m": "rad/s", "i_a": "A", "i_b": "A", "i_c": "A", "t_e": "N.m"}
+
+
+def fmpy_module() -> Any:
+    try:
+        import fmpy
+        import fmpy.fmi2
+    except ImportError as exc:
+        raise ConfigError("motor.kind fmu needs fmpy: pip install 'drive-hil[fmu]'") from exc
+    return fmpy
+
+
+def fmu_path(path: str) -> Path:
+    """The .fmu file: as named, or the reference FMU built once into the user's cache."""
+    if path != BUILTIN:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"motor.fmu.path: no FMU file {path!r}")
+        return p
+    from drive_hil.emulator.fmu import build
+
+    source = build.SOURCE.read_bytes() + build.model_description().encode()
+    tag = hashlib.sha256(source).hexdigest()[:16]
+    cache = Path.home() / ".cache" / "drive-hil" / "fmu"
+    out = cache / f"{build.MODEL}-{tag}.fmu"
+    if not out.is_file():
+        tmp = cache / f".{out.name}.{id(out)}"
+        build.build(tmp)
+        tmp.replace(out)  # atomic: a parallel run sees the whole file or none
+    return out
+
+
+def check_mapping(md: Any, cfg: FmuParams) -> dict[str, Any]:
+    """The mapped variables by role, checked against modelDescription.xml (names,
+    causalities, units where given); one line naming the first wrong one."""
+    if md.fmiVersion != "2.0":
+        raise ConfigError(f"motor.fmu.path: FMI {md.fmiVersion} is not supported here "
+                          "(FMI 2.0 co-simulation FMUs are)")
+    if md.coSimulation is None:
+        raise ConfigError("motor.fmu.path: the FMU has no co-simulation interface (model "
+                          "exchange only); export it for co-simulation")
+    by_name = {v.name: v for v in md.modelVariables}
+    roles: dict[str, Any] = {}
+    for group, causality in (("inputs", "input"), ("outputs", "output")):
+        mapping = getattr(cfg, group)
+        for role in mapping.__dataclass_fields__:
+            name = getattr(mapping, role)
+            if not name and role == "t_e":
+                continue
+            v = by_name.get(name)
+            where = f"motor.fmu.{group}.{role}"
+            if v is None:
+                raise ConfigError(f"{where}: the FMU has no variable {name!r}")
+            if v.causality != causality or v.type != "Real":
+                raise ConfigError(f"{where}: {name!r} is a {v.causality} {v.type}, not a "
+                                  f"{causality} Real")
+            unit = getattr(v, "unit", None) or (v.declaredType.unit if v.declaredType
+                                                else None)
+            if unit and unit != UNITS[role]:
+                raise ConfigError(f"{where}: {name!r} is in {unit}, not {UNITS[role]}")
+            roles[role] = v
+    for key in ("initial_speed", "substeps"):
+        name = getattr(cfg, key)
+        if name and name not in by_name:
+            raise ConfigError(f"motor.fmu.{key}: the FMU has no variable {name!r}")
+        if name:
+            roles[key] = by_name[name]
+    if cfg.set_parameters:
+        for pname in ("r_s", "l_d", "l_q", "psi_m", "n_p", "j", "b"):
+            v = by_name.get(pname)
+            if v is not None and v.causality != "parameter":
+                raise ConfigError(f"motor.fmu.{pname}: the FMU's {pname!r} is not a parameter")
+            if v is not None:
+                roles[f"par_{pname}"] = v
+    return roles
+
+
+def preflight(sc: Scenario) -> None:
+    """Before any node starts: fmpy is there, the FMU is (built and) readable, and its
+    mapping holds (:func:`check_mapping`)."""
+    fmpy = fmpy_module()
+    path = fmu_path(sc.plant_params().path)
+    check_mapping(_model_description(fmpy, path), sc.plant_params())
+
+
+def _model_description(fmpy: Any, path: Path) -> Any:
+    try:
+        return fmpy.read_model_description(str(path))
+    except Exception as exc:  # fmpy raises plain exceptions for a bad file
+        why = " ".join(str(exc).split())  # one line, whatever fmpy's message
+        raise ConfigError(f"motor.fmu.path: {path} is not a readable FMU ({why})") from exc
+
+
+class FmuAdapter:
+    """An FMU plant behind the PMSM's two-level bridge: commands become a stationary-frame
+    voltage vector limited to v_dc / sqrt(3), given to the FMU as star phase voltages. Outputs
+    off is the zero voltage vector (``plant.safe_state = "short"``: the FMU's own diodes,
+    if it has any, are not known here)."""
+
+    trace_names: tuple[str, ...] = ("t", *pmsm.STATE_NAMES, "t_e", "t_load", "u_d", "u_q",
+                                    "i_a", "i_b", "i_c")
+    estimate_sets = ESTIMATE_SETS
+
+    def __init__(self, sc: Scenario) -> None:
+        fmpy = fmpy_module()
+        self.sc = sc
+        self.cfg: FmuParams = sc.plant_params()
+        self.params = self.cfg.machine
+        self.v_dc = sc.plant.v_dc
+        self.peak = [0.0, 0.0]
+        path = fmu_path(self.cfg.path)
+        md = _model_description(fmpy, path)
+        self.roles = check_mapping(md, self.cfg)
+        self._dir = tempfile.mkdtemp(prefix="drive-hil-fmu-")
+        atexit.register(shutil.rmtree, self._dir, True)
+        fmpy.extract(str(path), self._dir)
+        self.fmu = fmpy.fmi2.FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
+                                       modelIdentifier=md.coSimulation.modelIdentifier,
+                                       instanceName="drive-hil")
+        f, r = self.fmu, self.roles
+        f.instantiate()
+        f.setupExperiment(startTime=0.0)
+        f.enterInitializationMode()
+        for key, v in r.items():
+            if key.startswith("par_"):
+                f.setReal([v.valueReference], [float(getattr(self.params, key[4:]))])
+        if "initial_speed" in r:
+            f.setReal([r["initial_speed"].valueReference], [sc.plant.initial_speed_rpm * RPM])
+        if "substeps" in r:
+            f.setInteger([r["substeps"].valueReference], [sc.plant.substeps])
+        f.exitInitializationMode()
+        self._in = [r[k].valueReference for k in ("u_a", "u_b", "u_c", "t_load")]
+        self._out = [r[k].valueReference for k in ("theta_m", "omega_m", "i_a", "i_b", "i_c")]
+        self._te = r["t_e"].valueReference if "t_e" in r else None
+        self._t = 0.0
+        self._read()
+
+    def _read(self) -> tuple[float, ...]:
+        th, w, ia, ib, ic = self.fmu.getReal(self._out)
+        self._i_abc = (ia, ib, ic)
+        self._t_e = self.fmu.getReal([self._te])[0] if self._te is not None else None
+        i_d, i_q = abc_to_dq(ia, ib, ic, self.params.n_p * th)
+        self._x = (i_d, i_q, w, th)
+        return self._x
+
+    def initial(self) -> tuple[float, ...]:
+        return self._x
+
+    def stepper(self) -> Callable[..., Any]:
+        dt, f, inputs, peak = self.sc.run.control_period_s, self.fmu, self._in, self.peak
+
+        def step(x: tuple[float, ...], u: tuple[float, ...]) -> tuple[float, ...]:
+            f.setReal(inputs, [u[0], u[1], u[2], u[5]])
+            status = f.doStep(currentCommunicationPoint=self._t, communicationStepSize=dt)
+            if status not in (None, 0):
+                raise RuntimeError(f"the FMU's doStep at {self._t:g} s returned {status}")
+            self._t += dt
+            y = self._read()
+            # an FMU shows its state at the communication points only: the trips see those
+            peak[0] = max(abs(v) for v in self._i_abc)
+            peak[1] = abs(y[2])
+            return y
+
+        return step
+
+    def angle_speed(self, x: tuple[float, ...]) -> tuple[float, float]:
+        return x[pmsm.THETA_M], x[pmsm.OMEGA_M]
+
+    def phase_currents(self, x: tuple[float, ...]) -> tuple[float, float, float]:
+        return self._i_abc  # as the FMU gives them (x is the latest state)
+
+    def command(self, u_a: float, u_b: float, u_c: float) -> tuple[tuple[float, ...], bool]:
+        ua, ub, sat = limit_star_voltage(u_a, u_b, u_c, self.v_dc)
+        # unlimited, the FMU takes the command itself (its own Clarke sees what the native
+        # plant's does); limited, the star voltages of the limited vector
+        phases = inverse_clarke(ua, ub) if sat else (u_a, u_b, u_c)
+        return (*phases, ua, ub), sat
+
+    def outputs_off(self) -> tuple[float, ...]:
+        return (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def full_input(self, u: tuple[float, ...], t_load: float) -> tuple[float, ...]:
+        return (*u, t_load)
+
+    def trace_row(self, t: float, x: tuple[float, ...], u: tuple[float, ...],
+                  t_load: float) -> tuple[float, ...]:
+        th = self.params.n_p * x[pmsm.THETA_M]
+        c, s = math.cos(th), math.sin(th)
+        t_e = self._t_e if self._t_e is not None else pmsm.torque(x[0], x[1], self.params)
+        return (t, *x, t_e, t_load, u[3] * c + u[4] * s, -u[3] * s + u[4] * c, *self._i_abc)
+
+    def open_phase(self, x: tuple[float, ...], phase: str) -> tuple[float, ...]:
+        raise ConfigError("open_phase: an FMU plant's windings are its own")  # refused earlier
+
+    def drift(self, parameter: str, factor: float) -> None:
+        raise ConfigError("parameter_drift: an FMU's parameters are fixed")  # refused earlier

@@ -1,0 +1,175 @@
+"""FMU plants (FMI 2.0 co-simulation through fmpy, the [fmu] extra): drive-hil's PMSM as a
+reference FMU, built here with the C compiler, validated by fmpy, equal to the native plant,
+running seed 001's experiment in lockstep and in real time; a wrong mapping, a missing
+variable and a model-exchange-only FMU refused in one line; without fmpy, one line too."""
+
+from __future__ import annotations
+
+import json
+import random
+import re
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drive_hil import api
+
+fmpy = pytest.importorskip("fmpy", reason="the [fmu] extra (fmpy) is not installed")
+if shutil.which("cc") is None and shutil.which("gcc") is None:
+    pytest.skip("no C compiler to build the reference FMU", allow_module_level=True)
+
+from drive_hil.emulator.fmu import build  # noqa: E402
+from drive_hil.host import netns  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def fmu(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build.build(tmp_path_factory.mktemp("fmu") / "pmsm.fmu")
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "drive_hil.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_the_reference_fmu_validates(fmu: Path) -> None:
+    from fmpy.validation import validate_fmu
+
+    assert validate_fmu(str(fmu)) == []
+    md = fmpy.read_model_description(str(fmu))
+    assert md.fmiVersion == "2.0" and md.coSimulation is not None
+    names = {v.name: v for v in md.modelVariables}
+    assert names["u_a"].causality == "input" and names["i_a"].causality == "output"
+    assert names["r_s"].start == "1.07" or float(names["r_s"].start) == 1.07
+
+
+def test_the_reference_fmu_is_the_native_plant_to_the_last_bit(fmu: Path) -> None:
+    """5000 periods of random phase voltages and a load: the FMU's state after each doStep
+    equals the native plant's stepper's, bit for bit."""
+    from fmpy.fmi2 import FMU2Slave
+
+    from drive_hil.emulator.plant import pmsm
+    from drive_hil.models.pmsm import PmsmParams
+    from drive_hil.models.transforms import clarke
+
+    md = fmpy.read_model_description(str(fmu))
+    unzipped = fmpy.extract(str(fmu))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    f = FMU2Slave(guid=md.guid, unzipDirectory=unzipped,
+                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName="t")
+    try:
+        f.instantiate()
+        f.setupExperiment(startTime=0.0)
+        f.enterInitializationMode()
+        f.setReal([vr["omega_m0"]], [20.0])
+        f.exitInitializationMode()
+        step = pmsm.make_stepper(PmsmParams(), 1e-4, 2)
+        x: tuple[float, ...] = (0.0, 0.0, 20.0, 0.0)
+        rng = random.Random(5)
+        for k in range(5000):
+            u = [rng.uniform(-60, 60) for _ in range(3)]
+            x = step(x, (*clarke(*u), 0.7))  # type: ignore[arg-type]
+            f.setReal([vr["u_a"], vr["u_b"], vr["u_c"], vr["t_load"]], [*u, 0.7])
+            f.doStep(currentCommunicationPoint=k * 1e-4, communicationStepSize=1e-4)
+            assert tuple(f.getReal([vr["i_d"], vr["i_q"], vr["omega_m"], vr["theta_m"]])) == x
+    finally:
+        f.terminate()
+        f.freeInstance()
+        shutil.rmtree(unzipped, ignore_errors=True)
+
+
+def test_seed_001_on_the_fmu_is_the_native_run(tmp_path: Path) -> None:
+    """pmsm_seed_fmu against pmsm_seed (outputs off as the short, as the FMU has it): every
+    trace column within 1e-9 (relative, 1e-12 absolute near zero), the estimates within 2 %."""
+    fmu_rep = api.run_in_process("pmsm_seed_fmu", out=tmp_path / "fmu")
+    native = api.run_in_process("pmsm_seed", overrides=["plant.safe_state=short"],
+                                out=tmp_path / "native")
+    assert fmu_rep.passed and native.passed, fmu_rep.problems
+    a, b = np.load(tmp_path / "fmu" / "trace.npz"), np.load(tmp_path / "native" / "trace.npz")
+    for name in b.files:
+        assert np.allclose(a[name], b[name], rtol=1e-9, atol=1e-12), name
+    for name, est in fmu_rep["estimates"].items():
+        assert est["rel_error"] < 0.02, (name, est)
+    assert fmu_rep["emulator"]["engine"]["name"] == "python"
+
+
+@pytest.mark.netns
+@pytest.mark.skipif(not netns.available(), reason="no private network namespace")
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_drive_hil_run_on_the_fmu_passes(tmp_path: Path, mode: str) -> None:
+    """`drive-hil run` on the reference FMU: seed 001 in lockstep; in real time at 1 kHz (the
+    real-time scenario's gains for 1 ms, as tests/test_realtime.py uses them)."""
+    from .helpers import skip_if_the_rig_overran
+
+    if mode == "lockstep":
+        args = ["pmsm_seed_fmu"]
+    else:
+        args = ["pmsm_realtime", "--set", 'motor.kind="fmu"', "--set",
+                'plant.safe_state="short"', "--set", "run.control_period_s=1e-3",
+                "--set", "controller.k_id=150", "--set", "controller.k_id0=5600",
+                "--set", "run.duration_s=1.5", "--set", "plant.max_current_a=65",
+                "--set", "run.watchdog_periods=40"]
+    r = subprocess.run([*netns.unshare_argv(), sys.executable, "-m", "drive_hil.cli", "run",
+                        *args, "--no-plots", "--quiet", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    rep = json.loads((tmp_path / "report.json").read_text())
+    skip_if_the_rig_overran(rep)
+    assert rep["passed"], (rep["problems"], r.stderr)
+    assert rep["mode"] == mode and rep["datasheet"]["motor"]["kind"] == "fmu"
+
+
+def _rewrite(fmu: Path, out: Path, pattern: str, new: str) -> Path:
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(out, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = re.sub(pattern, new, data.decode(), flags=re.S).encode()
+            dst.writestr(item, data)
+    return out
+
+
+@pytest.mark.parametrize(("sets", "says"), [
+    (['motor.fmu.outputs.i_a="i_x"'], "motor.fmu.outputs.i_a: the FMU has no variable 'i_x'"),
+    (['motor.fmu.inputs.u_a="i_a"'], "motor.fmu.inputs.u_a: 'i_a' is a output Real, not a "
+                                     "input Real"),
+    (['motor.fmu.outputs.theta_m="omega_m"'], "'omega_m' is in rad/s, not rad"),
+    (['plant.safe_state="open"'], 'plant.safe_state "open" needs the bridge'),
+])
+def test_a_wrong_mapping_is_one_line_and_exit_2(fmu: Path, sets: list[str], says: str) -> None:
+    r = cli("run", "pmsm_seed_fmu", "--set", f'motor.fmu.path="{fmu}"',
+            *(a for s in sets for a in ("--set", s)), "--out", str(fmu.parent / "bad"))
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_model_exchange_only_fmu_is_refused(fmu: Path) -> None:
+    me = _rewrite(fmu, fmu.parent / "me.fmu", r"<CoSimulation .*?</CoSimulation>",
+                  f'<ModelExchange modelIdentifier="{build.MODEL}"/>')
+    r = cli("run", "pmsm_seed_fmu", "--set", f'motor.fmu.path="{me}"')
+    assert r.returncode == 2 and "no co-simulation interface" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_without_fmpy_the_kind_says_which_extra(tmp_path: Path) -> None:
+    """fmpy hidden from the interpreter: `kind = "fmu"` is one line naming the extra."""
+    (tmp_path / "sitecustomize.py").write_text(
+        "import sys\nclass _NoFmpy:\n    def find_spec(self, name, path, target=None):\n"
+        "        if name == 'fmpy' or name.startswith('fmpy.'):\n"
+        "            raise ImportError('fmpy hidden')\n"
+        "sys.meta_path.insert(0, _NoFmpy())\n")
+    import os
+
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "run", "pmsm_seed_fmu",
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT, env=env)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip() == ("drive-hil: error: motor.kind fmu needs fmpy: pip install "
+                                "'drive-hil[fmu]'")
