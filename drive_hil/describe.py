@@ -62,7 +62,7 @@ def datasheet(sc: Scenario) -> dict[str, Any]:
         "scenario": sc.name,
         "description": sc.description,
         "motor": {"kind": kind.name, "description": kind.description,
-                  "parameters": parameters},
+                  "parameters": parameters, "plant_variables": kind.variables(sc)},
         "controller_model": model_d if model_d != params else "the plant's own parameters",
         "reference": dataclasses.asdict(sc.reference),
         "load": dataclasses.asdict(sc.load),
@@ -138,6 +138,9 @@ def _fmt(v: Any) -> str:
 def as_text(sheet: dict[str, Any]) -> str:
     lines = [f"{sheet['scenario']}: {sheet['description']}", "",
              f"motor: {sheet['motor']['kind']} ({sheet['motor']['description']})"]
+    for v in sheet["motor"].get("plant_variables") or []:  # an FMU's own
+        lines.append(f"  variable {v['name']}: {v['causality']} {v['type']} "
+                     f"{v['unit']} {v['description']}".rstrip())
     for prm in sheet["motor"]["parameters"]:
         sym = f" {prm['symbol']}" if prm["symbol"] and prm["symbol"] != prm["name"] else ""
         lines.append(f"  {prm['name']:<8}{sym:<10} {_fmt(prm['value']):>12} {prm['unit']:<10}"

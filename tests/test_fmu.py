@@ -50,6 +50,28 @@ def test_the_reference_fmu_validates(fmu: Path) -> None:
     assert names["r_s"].start == "1.07" or float(names["r_s"].start) == 1.07
 
 
+@pytest.fixture(scope="module")
+def fmu3(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build.build(tmp_path_factory.mktemp("fmu3") / "pmsm3.fmu", fmi="3.0")
+
+
+def test_the_reference_fmu_builds_for_fmi_3_and_agrees_with_fmi_2(fmu: Path, fmu3: Path,
+                                                                   tmp_path: Path) -> None:
+    """The same model behind the FMI 3.0 API: fmpy validates it, and seed 001 on it is the
+    FMI 2.0 run to the last bit."""
+    from fmpy.validation import validate_fmu
+
+    assert validate_fmu(str(fmu3)) == []
+    assert fmpy.read_model_description(str(fmu3)).fmiVersion == "3.0"
+    for name, path in (("2", fmu), ("3", fmu3)):
+        rep = api.run_in_process("pmsm_seed_fmu", out=tmp_path / name,
+                                 overrides=[f'motor.fmu.path="{path}"', "run.duration_s=0.2"])
+        assert rep.passed, rep.problems
+    a, b = np.load(tmp_path / "2" / "trace.npz"), np.load(tmp_path / "3" / "trace.npz")
+    for column in a.files:
+        assert np.array_equal(a[column], b[column]), column
+
+
 def test_the_reference_fmu_is_the_native_plant_to_the_last_bit(fmu: Path) -> None:
     """5000 periods of random phase voltages and a load: the FMU's state after each doStep
     equals the native plant's stepper's, bit for bit."""
@@ -173,3 +195,26 @@ def test_without_fmpy_the_kind_says_which_extra(tmp_path: Path) -> None:
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip() == ("drive-hil: error: motor.kind fmu needs fmpy: pip install "
                                 "'drive-hil[fmu]'")
+
+
+@pytest.mark.netns
+@pytest.mark.skipif(not netns.available(), reason="no private network namespace")
+def test_a_controller_written_from_the_docs_passes_on_the_fmu(tmp_path: Path) -> None:
+    """examples/python_controller (the DBC and `describe --json` only) against `drive-hil
+    emulator` alone on the reference FMU: the controller cannot tell the plant apart."""
+    fmu_sets = ["--set", 'motor.kind="fmu"', "--set", 'plant.safe_state="short"']
+    sheet, dbc = tmp_path / "motor.json", tmp_path / "drive.dbc"
+    sheet.write_text(cli("describe", "pmsm_known", "--json", *fmu_sets).stdout)
+    assert cli("dbc", "--scenario", "pmsm_known", "-o", str(dbc)).returncode == 0
+    group = "239.74.163.2"
+    sets = " ".join(f"'{a}'" for a in fmu_sets)
+    script = (f"{sys.executable} -m drive_hil.cli emulator pmsm_known {sets} --bus "
+              f"udp_multicast:{group} --report --out {tmp_path / 'run'} & "
+              f"{sys.executable} {ROOT / 'examples' / 'python_controller' / 'controller.py'} "
+              f"--dbc {dbc} --datasheet {sheet} --interface udp_multicast --channel {group}; "
+              "c=$?; wait $!; e=$?; echo ctrl=$c emu=$e")
+    r = subprocess.run([*netns.unshare_argv(), "sh", "-c", script], capture_output=True,
+                       text=True, timeout=300, cwd=ROOT)
+    assert "ctrl=0 emu=0" in r.stdout, r.stdout + r.stderr
+    rep = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert rep["passed"] is True and rep["datasheet"]["motor"]["kind"] == "fmu"

@@ -1,4 +1,4 @@
-"""A motor handed over as an FMU (FMI 2.0 co-simulation): what both peers may know.
+"""A motor handed over as an FMU (FMI 2.0 or 3.0 co-simulation): what both peers may know.
 
 The FMU is the plant; drive-hil's controller drives it as the PMSM it stands for. So the
 table names the FMU, maps its variables to the emulator's roles by name, and carries the

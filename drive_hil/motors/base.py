@@ -110,6 +110,9 @@ class MotorKind:
     #: what the orchestrating process checks of the plant before any node starts (a plant
     #: of files: an FMU's mapping), ``"module:attr"`` loaded on use, or None
     preflight: str | Callable[[Scenario], None] | None = None
+    #: the plant's own variables for the datasheet (an FMU's: name, causality, type, unit,
+    #: description), ``"module:attr"`` loaded on use, or None
+    plant_variables: str | Callable[[Scenario], list[dict[str, Any]]] | None = None
     #: the datasheet (drive-hil describe): parameter -> (symbol, unit, meaning)
     units: dict[str, tuple[str, str, str]] = field(default_factory=dict)
     #: the datasheet's conventions: angle zero, axes, transforms, what the wire's signals mean
@@ -124,6 +127,12 @@ class MotorKind:
         """The kind's preflight (ConfigError: one line, before any node starts)."""
         if self.preflight is not None:
             resolve(self.preflight, f"motor kind {self.name}: preflight")(sc)
+
+    def variables(self, sc: Scenario) -> list[dict[str, Any]] | None:
+        """The plant's own variables (:attr:`plant_variables`), or None."""
+        if self.plant_variables is None:
+            return None
+        return resolve(self.plant_variables, f"motor kind {self.name}: variables")(sc)
 
     def make_stage(self, sc: Scenario) -> ControlStage:
         """The control stage of ``sc`` (its module imported on first use)."""

@@ -1,4 +1,5 @@
-"""A motor handed over as an FMU (FMI 2.0 co-simulation, through fmpy): its registry entry.
+"""A motor handed over as an FMU (FMI 2.0 or 3.0 co-simulation, through fmpy): its registry
+entry.
 
 drive-hil's controller drives it as the PMSM it stands for (seed 001's laws and estimators),
 so the report, the criteria and the plots are the PMSM's, on the machine the table names.
@@ -54,8 +55,8 @@ if TYPE_CHECKING:  # mypy checks the factories named below against the nodes' Pr
 
 KIND = register(MotorKind(
     name="fmu",
-    description="a motor handed over as an FMU (FMI 2.0 co-simulation through fmpy), "
-                "driven as seed 001's PMSM",
+    description="a motor handed over as an FMU (FMI 2.0 or 3.0 co-simulation through "
+                "fmpy), driven as seed 001's PMSM",
     table=FmuParams,
     plant="drive_hil.emulator.adapters.fmu:FmuAdapter",
     stage="drive_hil.controller.stages.fmu:FmuStage",
@@ -70,6 +71,7 @@ KIND = register(MotorKind(
     max_phase_voltage=lambda v_dc: v_dc / math.sqrt(3.0),
     check=check,
     preflight="drive_hil.emulator.adapters.fmu:preflight",
+    plant_variables="drive_hil.emulator.adapters.fmu:variables",
     units={**pmsm_kind.KIND.units,
            "path": ("", "", "the .fmu file, or builtin:pmsm (drive-hil's PMSM as an FMU)")},
     conventions=pmsm_kind.KIND.conventions,

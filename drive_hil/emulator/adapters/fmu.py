@@ -1,4 +1,4 @@
-"""A motor handed over as an FMU (FMI 2.0 co-simulation), behind the PMSM's two-level bridge,
+"""A motor handed over as an FMU (FMI 2.0 or 3.0 co-simulation), behind the PMSM's two-level bridge,
 as the emulator node drives it. fmpy (the ``[fmu]`` extra) loads and steps it. docs/fmu.md.
 
 The FMU holds its own state. The adapter's state is what the FMU's outputs say:
@@ -36,6 +36,7 @@ def fmpy_module() -> Any:
     try:
         import fmpy
         import fmpy.fmi2
+        import fmpy.fmi3
     except ImportError as exc:
         raise ConfigError("motor.kind fmu needs fmpy: pip install 'drive-hil[fmu]'") from exc
     return fmpy
@@ -50,7 +51,8 @@ def fmu_path(path: str) -> Path:
         return p
     from drive_hil.emulator.fmu import build
 
-    source = build.SOURCE.read_bytes() + build.model_description().encode()
+    source = b"".join((build.HERE / n).read_bytes() for n in build.SOURCES["2.0"])
+    source += build.model_description().encode()
     tag = hashlib.sha256(source).hexdigest()[:16]
     cache = Path.home() / ".cache" / "drive-hil" / "fmu"
     out = cache / f"{build.MODEL}-{tag}.fmu"
@@ -64,9 +66,9 @@ def fmu_path(path: str) -> Path:
 def check_mapping(md: Any, cfg: FmuParams) -> dict[str, Any]:
     """The mapped variables by role, checked against modelDescription.xml (names,
     causalities, units where given); one line naming the first wrong one."""
-    if md.fmiVersion != "2.0":
+    if md.fmiVersion not in ("2.0", "3.0"):
         raise ConfigError(f"motor.fmu.path: FMI {md.fmiVersion} is not supported here "
-                          "(FMI 2.0 co-simulation FMUs are)")
+                          "(FMI 2.0 and 3.0 co-simulation FMUs are)")
     if md.coSimulation is None:
         raise ConfigError("motor.fmu.path: the FMU has no co-simulation interface (model "
                           "exchange only); export it for co-simulation")
@@ -82,7 +84,7 @@ def check_mapping(md: Any, cfg: FmuParams) -> dict[str, Any]:
             where = f"motor.fmu.{group}.{role}"
             if v is None:
                 raise ConfigError(f"{where}: the FMU has no variable {name!r}")
-            if v.causality != causality or v.type != "Real":
+            if v.causality != causality or v.type not in ("Real", "Float64"):
                 raise ConfigError(f"{where}: {name!r} is a {v.causality} {v.type}, not a "
                                   f"{causality} Real")
             unit = getattr(v, "unit", None) or (v.declaredType.unit if v.declaredType
@@ -112,6 +114,15 @@ def preflight(sc: Scenario) -> None:
     fmpy = fmpy_module()
     path = fmu_path(sc.plant_params().path)
     check_mapping(_model_description(fmpy, path), sc.plant_params())
+
+
+def variables(sc: Scenario) -> list[dict[str, Any]]:
+    """The FMU's variables, as modelDescription.xml declares them (the datasheet's list)."""
+    fmpy = fmpy_module()
+    md = _model_description(fmpy, fmu_path(sc.plant_params().path))
+    return [{"name": v.name, "causality": v.causality, "type": v.type,
+             "unit": getattr(v, "unit", None) or "", "description": v.description or ""}
+            for v in md.modelVariables]
 
 
 def _model_description(fmpy: Any, path: Path) -> Any:
@@ -145,20 +156,30 @@ class FmuAdapter:
         self._dir = tempfile.mkdtemp(prefix="drive-hil-fmu-")
         atexit.register(shutil.rmtree, self._dir, True)
         fmpy.extract(str(path), self._dir)
-        self.fmu = fmpy.fmi2.FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
-                                       modelIdentifier=md.coSimulation.modelIdentifier,
-                                       instanceName="drive-hil")
-        f, r = self.fmu, self.roles
-        f.instantiate()
-        f.setupExperiment(startTime=0.0)
-        f.enterInitializationMode()
+        r = self.roles
+        if md.fmiVersion == "3.0":
+            f = fmpy.fmi3.FMU3Slave(guid=md.guid, unzipDirectory=self._dir,
+                                    modelIdentifier=md.coSimulation.modelIdentifier,
+                                    instanceName="drive-hil")
+            f.instantiate()
+            f.enterInitializationMode(startTime=0.0)
+            self._set, self._get, set_int = f.setFloat64, f.getFloat64, f.setInt32
+        else:
+            f = fmpy.fmi2.FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
+                                    modelIdentifier=md.coSimulation.modelIdentifier,
+                                    instanceName="drive-hil")
+            f.instantiate()
+            f.setupExperiment(startTime=0.0)
+            f.enterInitializationMode()
+            self._set, self._get, set_int = f.setReal, f.getReal, f.setInteger
+        self.fmu = f
         for key, v in r.items():
             if key.startswith("par_"):
-                f.setReal([v.valueReference], [float(getattr(self.params, key[4:]))])
+                self._set([v.valueReference], [float(getattr(self.params, key[4:]))])
         if "initial_speed" in r:
-            f.setReal([r["initial_speed"].valueReference], [sc.plant.initial_speed_rpm * RPM])
+            self._set([r["initial_speed"].valueReference], [sc.plant.initial_speed_rpm * RPM])
         if "substeps" in r:
-            f.setInteger([r["substeps"].valueReference], [sc.plant.substeps])
+            set_int([r["substeps"].valueReference], [sc.plant.substeps])
         f.exitInitializationMode()
         self._in = [r[k].valueReference for k in ("u_a", "u_b", "u_c", "t_load")]
         self._out = [r[k].valueReference for k in ("theta_m", "omega_m", "i_a", "i_b", "i_c")]
@@ -167,9 +188,9 @@ class FmuAdapter:
         self._read()
 
     def _read(self) -> tuple[float, ...]:
-        th, w, ia, ib, ic = self.fmu.getReal(self._out)
+        th, w, ia, ib, ic = self._get(self._out)
         self._i_abc = (ia, ib, ic)
-        self._t_e = self.fmu.getReal([self._te])[0] if self._te is not None else None
+        self._t_e = self._get([self._te])[0] if self._te is not None else None
         i_d, i_q = abc_to_dq(ia, ib, ic, self.params.n_p * th)
         self._x = (i_d, i_q, w, th)
         return self._x
@@ -179,12 +200,14 @@ class FmuAdapter:
 
     def stepper(self) -> Callable[..., Any]:
         dt, f, inputs, peak = self.sc.run.control_period_s, self.fmu, self._in, self.peak
+        put = self._set
 
         def step(x: tuple[float, ...], u: tuple[float, ...]) -> tuple[float, ...]:
-            f.setReal(inputs, [u[0], u[1], u[2], u[5]])
-            status = f.doStep(currentCommunicationPoint=self._t, communicationStepSize=dt)
-            if status not in (None, 0):
-                raise RuntimeError(f"the FMU's doStep at {self._t:g} s returned {status}")
+            put(inputs, [u[0], u[1], u[2], u[5]])
+            # fmpy raises on an error status; FMI 3.0 also says whether the FMU must stop
+            done = f.doStep(currentCommunicationPoint=self._t, communicationStepSize=dt)
+            if isinstance(done, tuple) and done[1]:
+                raise RuntimeError(f"the FMU asked to terminate at {self._t:g} s")
             self._t += dt
             y = self._read()
             # an FMU shows its state at the communication points only: the trips see those

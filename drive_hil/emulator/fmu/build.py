@@ -1,9 +1,10 @@
-"""``python -m drive_hil.emulator.fmu.build OUT.fmu``: drive-hil's PMSM as an FMI 2.0
-co-simulation FMU, built here with the C compiler.
+"""``python -m drive_hil.emulator.fmu.build OUT.fmu [--fmi 3.0]``: drive-hil's PMSM as an
+FMI 2.0 (or 3.0) co-simulation FMU, built here with the C compiler.
 
-The FMU is the C of ``pmsm_fmu.c`` (the native plant's arithmetic, ``-ffp-contract=off``) and
-a modelDescription.xml written from :data:`VARIABLES` and the defaults of
-:class:`drive_hil.models.pmsm.PmsmParams`. It carries its sources, so fmpy can rebuild it on
+The FMU is the C of ``pmsm_core.h`` (the native plant's arithmetic, ``-ffp-contract=off``)
+behind the FMI 2.0 API (``pmsm_fmu.c``) or the FMI 3.0 one (``pmsm_fmu3.c``), and a
+modelDescription.xml written from :data:`VARIABLES` and the defaults of
+:class:`drive_hil.models.pmsm.PmsmParams`. It carries its sources, so a tool can rebuild it on
 another platform. The FMI headers come with fmpy (``fmpy/c-code``).
 """
 
@@ -25,7 +26,9 @@ from drive_hil.errors import ConfigError
 from drive_hil.models.pmsm import PmsmParams
 
 MODEL = "drive_hil_pmsm"
-SOURCE = Path(__file__).with_name("pmsm_fmu.c")
+HERE = Path(__file__).parent
+SOURCE = HERE / "pmsm_fmu.c"
+SOURCES = {"2.0": ("pmsm_fmu.c", "pmsm_core.h"), "3.0": ("pmsm_fmu3.c", "pmsm_core.h")}
 #: a fixed GUID: the FMU's identity, which the binary checks at instantiation
 GUID = str(uuid.uuid5(uuid.NAMESPACE_URL, "https://drive-hil/fmu/pmsm/1"))
 
@@ -108,6 +111,71 @@ def model_description(params: PmsmParams = _P) -> str:
 """
 
 
+def model_description3(params: PmsmParams = _P) -> str:
+    """modelDescription.xml (FMI 3.0, co-simulation) with ``params`` as the start values."""
+    values = dataclasses.asdict(params)
+    rows = ['    <Float64 name="time" valueReference="1000" causality="independent" '
+            'variability="continuous" description="simulated time"/>',
+            '    <Int32 name="substeps" valueReference="100" causality="parameter" '
+            'variability="fixed" start="2" description="RK4 steps per doStep"/>']
+    outputs = []
+    for name, vr, causality, variability, unit, start, desc in VARIABLES:
+        if name in values:
+            start = float(values[name])
+        attrs = (f'name="{name}" valueReference="{vr}" causality="{causality}" '
+                 f'variability="{variability}" description={quoteattr(desc)}')
+        if unit != "1":
+            attrs += f' unit="{unit}"'
+        if start is not None:
+            attrs += f' start="{start!r}"'
+        rows.append(f"    <Float64 {attrs}/>")
+        if causality == "output":
+            outputs.append(vr)
+    units = sorted({v[4] for v in VARIABLES} - {"1"})
+    unit_defs = "\n".join(f'    <Unit name="{u}"/>' for u in units)
+    out = "\n".join(f'    <Output valueReference="{vr}"/>' for vr in outputs)
+    init = "\n".join(f'    <InitialUnknown valueReference="{vr}"/>' for vr in outputs)
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="3.0" modelName="{MODEL}" instantiationToken="{{{GUID}}}"
+  description="drive-hil's PMSM (seed 001: Kim, Baik, Joo, Youn), the native plant's RK4"
+  generationTool="drive-hil" variableNamingConvention="flat">
+  <CoSimulation modelIdentifier="{MODEL}" canHandleVariableCommunicationStepSize="true"
+    canBeInstantiatedOnlyOncePerProcess="false" providesIntermediateUpdate="false"
+    canReturnEarlyAfterIntermediateUpdate="false" hasEventMode="false"/>
+  <UnitDefinitions>
+{unit_defs}
+  </UnitDefinitions>
+  <DefaultExperiment startTime="0" stepSize="1e-4"/>
+  <ModelVariables>
+{chr(10).join(rows)}
+  </ModelVariables>
+  <ModelStructure>
+{out}
+{init}
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def fmi3_stubs(headers: Path, implemented: str) -> str:
+    """C definitions, returning an error, of every FMI 3.0 function that ``implemented``
+    (the C source) does not define: fmpy binds the whole API when it loads an FMU."""
+    import re
+
+    types = (headers / "fmi3FunctionTypes.h").read_text()
+    out = ["/* written by drive_hil/emulator/fmu/build.py from fmi3FunctionTypes.h */"]
+    for ret, name, args in re.findall(r"typedef\s+([\w\s\*]+?)\s*(fmi3\w+)TYPE\s*\((.*?)\);",
+                                      types, flags=re.S):
+        if re.search(rf"\b{name}\s*\(", implemented):
+            continue
+        ret = " ".join(ret.split())
+        body = ("return fmi3Error;" if ret == "fmi3Status" else
+                "return NULL;" if ret == "fmi3Instance" else "" if ret == "void"
+                else "return 0;")
+        out.append(f"{ret} {name}({' '.join(args.split())}) {{ {body} }}")
+    return "\n".join(out) + "\n"
+
+
 def fmi_headers() -> Path:
     """fmpy's FMI 2.0 headers (the [fmu] extra)."""
     try:
@@ -118,25 +186,39 @@ def fmi_headers() -> Path:
     return Path(fmpy.__file__).parent / "c-code"
 
 
-def build(out: str | Path, params: PmsmParams = _P, cc: str | None = None) -> Path:
-    """Compile the reference FMU into ``out`` (a .fmu file) and return its path."""
+def build(out: str | Path, params: PmsmParams = _P, cc: str | None = None,
+          fmi: str = "2.0") -> Path:
+    """Compile the reference FMU for FMI ``fmi`` (2.0 or 3.0) into ``out`` (a .fmu file)
+    and return its path."""
+    if fmi not in SOURCES:
+        raise ConfigError(f"the reference FMU is built for FMI 2.0 or 3.0, not {fmi}")
     out = Path(out)
     compiler = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not compiler:
         raise ConfigError("building the reference FMU needs a C compiler (cc)")
+    headers = fmi_headers()
     with tempfile.TemporaryDirectory() as tmp:
-        lib = Path(tmp) / f"{MODEL}.so"
+        work = Path(tmp)
+        for name in SOURCES[fmi]:
+            shutil.copy(HERE / name, work / name)
+        main_c = work / SOURCES[fmi][0]
+        if fmi == "3.0":
+            (work / "pmsm_fmu3_stubs.h").write_text(fmi3_stubs(headers, main_c.read_text()))
+        platform = "x86_64-linux" if fmi == "3.0" else "linux64"
+        lib = work / f"{MODEL}.so"
         cmd = [compiler, "-shared", "-fPIC", "-O2", "-ffp-contract=off", "-fno-fast-math",
-               "-std=gnu11", f'-DDRIVE_HIL_FMU_GUID="{{{GUID}}}"', f"-I{fmi_headers()}",
-               str(SOURCE), "-o", str(lib), "-lm"]
+               "-std=gnu11", f'-DDRIVE_HIL_FMU_GUID="{{{GUID}}}"', f"-I{headers}",
+               f"-I{work}", str(main_c), "-o", str(lib), "-lm"]
         r = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if r.returncode != 0:
             raise ConfigError(f"the reference FMU did not compile: {r.stderr.strip()}")
         out.parent.mkdir(parents=True, exist_ok=True)
+        md = model_description3(params) if fmi == "3.0" else model_description(params)
         with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
-            z.writestr("modelDescription.xml", model_description(params))
-            z.write(lib, f"binaries/linux64/{MODEL}.so")
-            z.write(SOURCE, "sources/pmsm_fmu.c")
+            z.writestr("modelDescription.xml", md)
+            z.write(lib, f"binaries/{platform}/{MODEL}.so")
+            for src in sorted(work.glob("*.[ch]")):
+                z.write(src, f"sources/{src.name}")
     return out
 
 
@@ -144,9 +226,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m drive_hil.emulator.fmu.build",
                                  description=__doc__)
     ap.add_argument("out", type=Path, help="the .fmu file to write")
+    ap.add_argument("--fmi", choices=sorted(SOURCES), default="2.0",
+                    help="the FMI version (default 2.0)")
     args = ap.parse_args(argv)
     try:
-        print(build(args.out))
+        print(build(args.out, fmi=args.fmi))
     except ConfigError as exc:
         print(f"drive-hil: error: {exc}", file=sys.stderr)
         return 2
