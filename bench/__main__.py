@@ -72,6 +72,43 @@ def plant_srm_us(periods: int) -> float:
     return (time.process_time() - t0) / periods * 1e6
 
 
+def fmu_pmsm_us(periods: int) -> float | None:
+    """The reference FMU (drive-hil's PMSM, FMI 2.0) through fmpy, as the FMU plant steps
+    it: setReal, doStep and getReal per 0.1 ms period, 2 substeps; None without fmpy or a
+    C compiler."""
+    import tempfile
+
+    try:
+        import fmpy
+        from fmpy.fmi2 import FMU2Slave
+
+        from drive_hil.emulator.fmu import build
+        with tempfile.TemporaryDirectory() as tmp:
+            path = build.build(Path(tmp) / "pmsm.fmu")
+            md = fmpy.read_model_description(str(path))
+            unzipped = fmpy.extract(str(path), str(Path(tmp) / "x"))
+            vr = {v.name: v.valueReference for v in md.modelVariables}
+            f = FMU2Slave(guid=md.guid, unzipDirectory=unzipped,
+                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName="b")
+            f.instantiate()
+            f.setupExperiment(startTime=0.0)
+            f.enterInitializationMode()
+            f.exitInitializationMode()
+            ins = [vr[n] for n in ("u_a", "u_b", "u_c", "t_load")]
+            outs = [vr[n] for n in ("theta_m", "omega_m", "i_a", "i_b", "i_c")]
+            t0 = time.process_time()
+            for k in range(periods):
+                f.setReal(ins, [20.0, -10.0, -10.0, 0.5])
+                f.doStep(currentCommunicationPoint=k * 1e-4, communicationStepSize=1e-4)
+                f.getReal(outs)
+            spent = (time.process_time() - t0) / periods * 1e6
+            f.terminate()
+            f.freeInstance()
+            return spent
+    except Exception:  # no fmpy, no compiler: the row says n/a
+        return None
+
+
 def srm_law_us(law: str, periods: int) -> float:
     """CPU per control period of the SRM controller's law stage (no bus): ``known`` or an
     adaptive update law, closed around the plant on the trapezoid, the plant not counted."""
@@ -383,8 +420,11 @@ def run_all(quick: bool, loaded: bool = False, realtime_only: bool = False) -> d
     srm_v = srm_s["median"]
     gem_v = gem_pmsm_us(gem_periods)
     gem_s = repeat(lambda: gem_pmsm_us(gem_periods) or 0.0, reps) if gem_v else None
+    fmu_s = (repeat(lambda: fmu_pmsm_us(periods // 10) or 0.0, reps)
+             if fmu_pmsm_us(100) is not None else None)
     res["plant_us_per_period"] = {"pmsm": pm["median"], "srm": srm_v,
-                                  "gem_pmsm": gem_s["median"] if gem_s else None}
+                                  "gem_pmsm": gem_s["median"] if gem_s else None,
+                                  "fmu_pmsm": fmu_s["median"] if fmu_s else None}
     res["plant_detail"] = {"pmsm": pm, "gem_pmsm": gem_s}
     res["plant_speedup_vs_gem"] = gem_s["median"] / pm["median"] if gem_s else None
     law_periods = 3_000 if quick else 10_000
@@ -602,6 +642,8 @@ def tables(res: dict[str, Any]) -> str:
         f"| drive-hil PMSM (RK4, 2 substeps) | {_fmt(pu['pmsm'])} |",
         f"| drive-hil SRM (RK4, 2 substeps, diode clamp) | {_fmt(pu['srm'])} |",
         f"| gym-electric-motor Cont-CC-PMSM-v0 step | {_fmt(pu['gem_pmsm'])} |",
+        f"| drive-hil PMSM as an FMU through fmpy (docs/fmu.md) | "
+        f"{_fmt(pu.get('fmu_pmsm'))} |",
         f"| **speed-up against gym-electric-motor** | **{_fmt(res['plant_speedup_vs_gem'])}x** |",
         "",
         "| SRM controller law stage, wall time per 0.1 ms period (no bus) | us |",

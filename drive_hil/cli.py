@@ -193,6 +193,9 @@ def build_parser(analysis: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--rates", default="1000,2000,5000,10000,20000", metavar="HZ,...",
                    help="control rates to measure (default 1, 2, 5, 10, 20 kHz)")
     p.add_argument("--json", action="store_true", help="as JSON")
+    p.add_argument("--fmu", default=None, metavar="FMU",
+                   help="also the floor of an FMU plant (a .fmu, or builtin:pmsm): a Python "
+                        "deadline loop that steps it once per tick (docs/fmu.md)")
 
     if analysis:
         from drive_hil.analysis_cli import add_parsers
@@ -413,7 +416,7 @@ def _doctor(args: argparse.Namespace, argv: list[str]) -> int:
     io = spec.is_multicast
     if io and runner.needs_namespace(spec, False):  # the I/O floor stays on this machine
         return runner.reexec_in_namespace(_replace_bus(list(argv), str(spec)))
-    res = doctor.measure(rates, args.seconds, io=io)
+    res = doctor.measure(rates, args.seconds, io=io, fmu=args.fmu)
     res["bus"] = str(spec)
     sys.stdout.write(dumps(res) + "\n" if args.json else doctor.as_text(res))
     return 0

@@ -48,9 +48,46 @@ def _python_floor(rate: float, seconds: float, fifo: bool, priority: int) -> dic
             "worst_late_us": round(worst * 1e-3, 1), "sched_fifo": on}
 
 
+def _fmu_floor(path: str, rate: float, seconds: float, fifo: bool,
+               priority: int) -> dict[str, Any]:
+    """A Python absolute-deadline loop that steps an FMU plant (the default mapping, the
+    PMSM's machine) once per tick, as the Python engine would: its late ticks."""
+    import select
+    import time
+
+    from drive_hil.config import MotorConfig, PlantConfig, Scenario
+    from drive_hil.emulator.adapters.fmu import FmuAdapter
+    from drive_hil.models.fmu import FmuParams
+    from drive_hil.timing import RigPriority
+
+    sc = Scenario(run=RunConfig(mode="realtime", control_period_s=1.0 / rate),
+                  motor=MotorConfig(kind="fmu", params=FmuParams(path=path)),
+                  plant=PlantConfig(safe_state="short"))
+    plant = FmuAdapter(sc)
+    step, x = plant.stepper(), plant.initial()
+    u = plant.full_input(plant.command(10.0, -5.0, -5.0)[0], 0.0)
+    n = max(1, round(rate * seconds))
+    period = round(1e9 / rate)
+    late_n = worst = 0
+    with RigPriority(priority if fifo else None):
+        due = time.perf_counter_ns()
+        for _ in range(n):
+            due += period
+            rem = due - time.perf_counter_ns()
+            if rem > 0:
+                select.select([], [], [], rem * 1e-9)
+            late = time.perf_counter_ns() - due
+            worst = max(worst, late)
+            late_n += late > period
+            x = step(x, u)
+    return {"ticks": n, "late": late_n, "late_rate": late_n / n,
+            "worst_late_us": round(worst * 1e-3, 1)}
+
+
 def measure(rates: tuple[int, ...] = DEFAULT_RATES, seconds: float = 1.0,
-            io: bool = True) -> dict[str, Any]:
-    """The floors at each rate and the rates held (see the module's docstring)."""
+            io: bool = True, fmu: str | None = None) -> dict[str, Any]:
+    """The floors at each rate and the rates held (see the module's docstring); with
+    ``fmu``, also the floor of that FMU plant on the Python engine and the rates it holds."""
     run = RunConfig()
     priority = run.rig_priority or 10
     built, why = engine.compiled_status()
@@ -70,7 +107,17 @@ def measure(rates: tuple[int, ...] = DEFAULT_RATES, seconds: float = 1.0,
                 and f["sched"] == used_sched]
         if mine and all(f["late_rate"] <= limit for f in mine):
             held.append(rate)
+    fmu_held = None
+    if fmu is not None:
+        fmu_held = []
+        for rate in rates:
+            fl = _fmu_floor(fmu, float(rate), seconds, fifo, priority)
+            floors.append({"rate_hz": rate, "kind": "fmu", "loop": "python",
+                           "sched": used_sched, **fl})
+            if fl["late_rate"] <= limit:
+                fmu_held.append(rate)
     return {
+        "fmu_rates_held_hz": fmu_held,
         "engine": {"compiled_built": built, "why_not": why, "real_time_runs_on": used_loop},
         "sched_fifo": {"permitted": fifo, "priority": priority, "why_not": fifo_why,
                        "real_time_runs_at": used_sched},
@@ -124,6 +171,11 @@ def as_text(res: dict[str, Any]) -> str:
     held = res["rates_held_hz"]
     lines += ["", "this host holds: " + (", ".join(f"{r / 1000:g} kHz" for r in held)
                                          if held else "none of the rates measured")]
+    fmu = res.get("fmu_rates_held_hz")
+    if fmu is not None:
+        lines.append("the FMU plant (Python engine) holds: "
+                     + (", ".join(f"{r / 1000:g} kHz" for r in fmu) if fmu
+                        else "none of the rates measured"))
     if not res["io_measured"]:
         lines.append("(the I/O floor needs the compiled engine and udp_multicast; the timer "
                      "floor alone was measured)")

@@ -218,3 +218,16 @@ def test_a_controller_written_from_the_docs_passes_on_the_fmu(tmp_path: Path) ->
     assert "ctrl=0 emu=0" in r.stdout, r.stdout + r.stderr
     rep = json.loads((tmp_path / "run" / "report.json").read_text())
     assert rep["passed"] is True and rep["datasheet"]["motor"]["kind"] == "fmu"
+
+
+def test_doctor_measures_the_fmu_plants_floor() -> None:
+    """`drive-hil doctor --fmu`: a Python deadline loop stepping the FMU each tick, per rate
+    (its verdict is the host's: only its presence and its counts are checked)."""
+    r = cli("doctor", "--json", "--seconds", "0.05", "--rates", "500,1000", "--bus",
+            "virtual:doctor", "--fmu", "builtin:pmsm")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    rows = [f for f in res["floors"] if f["kind"] == "fmu"]
+    assert [f["rate_hz"] for f in rows] == [500, 1000]
+    assert [f["ticks"] for f in rows] == [25, 50]
+    assert set(res["fmu_rates_held_hz"]) <= {500, 1000}
