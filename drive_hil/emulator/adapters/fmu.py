@@ -12,8 +12,10 @@ from __future__ import annotations
 import atexit
 import hashlib
 import math
+import os
 import shutil
 import tempfile
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -57,7 +59,7 @@ def fmu_path(path: str) -> Path:
     cache = Path.home() / ".cache" / "drive-hil" / "fmu"
     out = cache / f"{build.MODEL}-{tag}.fmu"
     if not out.is_file():
-        tmp = cache / f".{out.name}.{id(out)}"
+        tmp = cache / f".{out.name}.{os.getpid()}.{uuid.uuid4().hex}"  # one per builder
         build.build(tmp)
         tmp.replace(out)  # atomic: a parallel run sees the whole file or none
     return out
