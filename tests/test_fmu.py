@@ -107,12 +107,50 @@ def test_the_reference_fmu_is_the_native_plant_to_the_last_bit(fmu: Path) -> Non
         shutil.rmtree(unzipped, ignore_errors=True)
 
 
+def test_the_reference_fmus_open_bridge_is_the_native_one_to_the_last_bit(fmu: Path) -> None:
+    """output_enable 0: every switch off. From currents that commutate into the diodes, at
+    300 V and at 60 V (rectifying), the FMU follows drive_hil.emulator.plant.pmsm_open."""
+    from fmpy.fmi2 import FMU2Slave
+
+    from drive_hil.emulator.plant import pmsm_open
+    from drive_hil.models.pmsm import PmsmParams
+
+    md = fmpy.read_model_description(str(fmu))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    for v_dc in (300.0, 60.0):
+        unzipped = fmpy.extract(str(fmu))
+        f = FMU2Slave(guid=md.guid, unzipDirectory=unzipped,
+                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName="o")
+        try:
+            f.instantiate()
+            f.setupExperiment(startTime=0.0)
+            f.enterInitializationMode()
+            f.setReal([vr["omega_m0"], vr["v_dc"]], [62.8, v_dc])
+            f.exitInitializationMode()
+            x: tuple[float, ...] = (0.0, 0.0, 62.8, 0.0)
+            drive = pmsm_open.make_open_stepper(PmsmParams(), v_dc, 1e-4, 2)
+            from drive_hil.emulator.plant import pmsm
+
+            on = pmsm.make_stepper(PmsmParams(), 1e-4, 2)
+            for k in range(400):
+                enable = 1.0 if k < 100 else 0.0  # driven, then every switch off
+                f.setReal([vr["u_a"], vr["u_b"], vr["u_c"], vr["t_load"],
+                           vr["output_enable"]], [30.0, -15.0, -15.0, 0.0, enable])
+                f.doStep(currentCommunicationPoint=k * 1e-4, communicationStepSize=1e-4)
+                x = on(x, (30.0, 0.0, 0.0)) if enable else drive(x, 0.0)  # type: ignore[arg-type]
+                got = tuple(f.getReal([vr["i_d"], vr["i_q"], vr["omega_m"], vr["theta_m"]]))
+                assert got == x, (v_dc, k)
+        finally:
+            f.terminate()
+            f.freeInstance()
+            shutil.rmtree(unzipped, ignore_errors=True)
+
+
 def test_seed_001_on_the_fmu_is_the_native_run(tmp_path: Path) -> None:
-    """pmsm_seed_fmu against pmsm_seed (outputs off as the short, as the FMU has it): every
-    trace column within 1e-9 (relative, 1e-12 absolute near zero), the estimates within 2 %."""
+    """pmsm_seed_fmu against pmsm_seed: every trace column within 1e-9 (relative, 1e-12
+    absolute near zero), the estimates within 2 %."""
     fmu_rep = api.run_in_process("pmsm_seed_fmu", out=tmp_path / "fmu")
-    native = api.run_in_process("pmsm_seed", overrides=["plant.safe_state=short"],
-                                out=tmp_path / "native")
+    native = api.run_in_process("pmsm_seed", out=tmp_path / "native")
     assert fmu_rep.passed and native.passed, fmu_rep.problems
     a, b = np.load(tmp_path / "fmu" / "trace.npz"), np.load(tmp_path / "native" / "trace.npz")
     for name in b.files:
@@ -162,7 +200,7 @@ def _rewrite(fmu: Path, out: Path, pattern: str, new: str) -> Path:
     (['motor.fmu.inputs.u_a="i_a"'], "motor.fmu.inputs.u_a: 'i_a' is a output Real, not a "
                                      "input Real"),
     (['motor.fmu.outputs.theta_m="omega_m"'], "'omega_m' is in rad/s, not rad"),
-    (['plant.safe_state="open"'], 'plant.safe_state "open" needs the bridge'),
+    (['motor.fmu.inputs.output_enable=""'], 'plant.safe_state "open" needs the bridge'),
 ])
 def test_a_wrong_mapping_is_one_line_and_exit_2(fmu: Path, sets: list[str], says: str) -> None:
     r = cli("run", "pmsm_seed_fmu", "--set", f'motor.fmu.path="{fmu}"',

@@ -21,13 +21,16 @@ BUILTIN = "builtin:pmsm"
 
 @dataclass(frozen=True)
 class FmuInputs:
-    """``[motor.fmu.inputs]``: the FMU's input variables for the star phase voltages and the
-    load torque."""
+    """``[motor.fmu.inputs]``: the FMU's input variables for the star phase voltages, the
+    load torque and (optional) the bridge's enable."""
 
     u_a: str = "u_a"
     u_b: str = "u_b"
     u_c: str = "u_c"
     t_load: str = "t_load"
+    #: optional ("" for none): an input that switches the FMU's own bridge off (0) or on
+    #: (1); with it, outputs off is the FMU's open bridge (plant.safe_state "open")
+    output_enable: str = ""
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,8 @@ class FmuParams:
     #: FMU parameters for the initial speed [rad/s] and the RK4 substeps ("" for none)
     initial_speed: str = "omega_m0"
     substeps: str = "substeps"
+    #: the FMU parameter for plant.v_dc ("" for none)
+    dc_link: str = "v_dc"
     #: the machine (seed 001's PMSM by default): the controller's model, the report's truth
     r_s: float = PmsmParams.r_s
     l_d: float = PmsmParams.l_d

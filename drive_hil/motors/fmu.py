@@ -31,10 +31,11 @@ def estimates_plot(sc: Scenario, series: Series, trace: Any, out: Path, plt: Any
 
 def check(sc: Scenario) -> None:
     """What an FMU plant cannot do here is refused before anything runs."""
-    if sc.plant.safe_state != "short":
-        raise ConfigError('plant.safe_state "open" needs the bridge\'s diodes inside the plant,'
-                          ' which an FMU plant does not have here: set plant.safe_state = '
-                          '"short" (outputs off: the zero voltage vector)')
+    if sc.plant.safe_state == "open" and not sc.plant_params().inputs.output_enable:
+        raise ConfigError('plant.safe_state "open" needs the bridge\'s diodes inside the plant:'
+                          ' map the FMU\'s enable input (motor.fmu.inputs.output_enable), or '
+                          'set plant.safe_state = "short" (outputs off: the zero voltage '
+                          'vector)')
     if not sc.inverter.ideal:
         raise ConfigError("[inverter]: dead time and drops are not modelled for an FMU plant")
     if sc.load.passive:

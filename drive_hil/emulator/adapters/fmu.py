@@ -30,7 +30,8 @@ from drive_hil.models.transforms import abc_to_dq, inverse_clarke
 from drive_hil.units import RPM
 
 #: the units a mapped variable may declare (where it declares one)
-UNITS = {"u_a": "V", "u_b": "V", "u_c": "V", "t_load": "N.m", "theta_m": "rad",
+UNITS = {"u_a": "V", "u_b": "V", "u_c": "V", "t_load": "N.m", "output_enable": "1",
+         "theta_m": "rad",
          "omega_m": "rad/s", "i_a": "A", "i_b": "A", "i_c": "A", "t_e": "N.m"}
 
 
@@ -80,8 +81,8 @@ def check_mapping(md: Any, cfg: FmuParams) -> dict[str, Any]:
         mapping = getattr(cfg, group)
         for role in mapping.__dataclass_fields__:
             name = getattr(mapping, role)
-            if not name and role == "t_e":
-                continue
+            if not name and role in ("t_e", "output_enable"):
+                continue  # optional roles
             v = by_name.get(name)
             where = f"motor.fmu.{group}.{role}"
             if v is None:
@@ -94,7 +95,7 @@ def check_mapping(md: Any, cfg: FmuParams) -> dict[str, Any]:
             if unit and unit != UNITS[role]:
                 raise ConfigError(f"{where}: {name!r} is in {unit}, not {UNITS[role]}")
             roles[role] = v
-    for key in ("initial_speed", "substeps"):
+    for key in ("initial_speed", "substeps", "dc_link"):
         name = getattr(cfg, key)
         if name and name not in by_name:
             raise ConfigError(f"motor.fmu.{key}: the FMU has no variable {name!r}")
@@ -138,8 +139,8 @@ def _model_description(fmpy: Any, path: Path) -> Any:
 class FmuAdapter:
     """An FMU plant behind the PMSM's two-level bridge: commands become a stationary-frame
     voltage vector limited to v_dc / sqrt(3), given to the FMU as star phase voltages. Outputs
-    off is the zero voltage vector (``plant.safe_state = "short"``: the FMU's own diodes,
-    if it has any, are not known here)."""
+    off is the FMU's own open bridge where it has an enable input (``inputs.output_enable``,
+    ``plant.safe_state = "open"``), else the zero voltage vector (``"short"``)."""
 
     trace_names: tuple[str, ...] = ("t", *pmsm.STATE_NAMES, "t_e", "t_load", "u_d", "u_q",
                                     "i_a", "i_b", "i_c")
@@ -182,8 +183,13 @@ class FmuAdapter:
             self._set([r["initial_speed"].valueReference], [sc.plant.initial_speed_rpm * RPM])
         if "substeps" in r:
             set_int([r["substeps"].valueReference], [sc.plant.substeps])
+        if "dc_link" in r:
+            self._set([r["dc_link"].valueReference], [sc.plant.v_dc])
         f.exitInitializationMode()
         self._in = [r[k].valueReference for k in ("u_a", "u_b", "u_c", "t_load")]
+        self._enable = r["output_enable"].valueReference if "output_enable" in r else None
+        if self._enable is not None:
+            self._in.append(self._enable)
         self._out = [r[k].valueReference for k in ("theta_m", "omega_m", "i_a", "i_b", "i_c")]
         self._te = r["t_e"].valueReference if "t_e" in r else None
         self._t = 0.0
@@ -202,10 +208,12 @@ class FmuAdapter:
 
     def stepper(self) -> Callable[..., Any]:
         dt, f, inputs, peak = self.sc.run.control_period_s, self.fmu, self._in, self.peak
-        put = self._set
+        put, with_enable = self._set, self._enable is not None
 
         def step(x: tuple[float, ...], u: tuple[float, ...]) -> tuple[float, ...]:
-            put(inputs, [u[0], u[1], u[2], u[5]])
+            # u: three phase voltages, u_alpha, u_beta, the enable, the load torque
+            put(inputs, [u[0], u[1], u[2], u[6], u[5]] if with_enable
+                else [u[0], u[1], u[2], u[6]])
             # fmpy raises on an error status; FMI 3.0 also says whether the FMU must stop
             done = f.doStep(currentCommunicationPoint=self._t, communicationStepSize=dt)
             if isinstance(done, tuple) and done[1]:
@@ -230,10 +238,13 @@ class FmuAdapter:
         # unlimited, the FMU takes the command itself (its own Clarke sees what the native
         # plant's does); limited, the star voltages of the limited vector
         phases = inverse_clarke(ua, ub) if sat else (u_a, u_b, u_c)
-        return (*phases, ua, ub), sat
+        return (*phases, ua, ub, 1.0), sat
 
     def outputs_off(self) -> tuple[float, ...]:
-        return (0.0, 0.0, 0.0, 0.0, 0.0)
+        # open: the FMU's own bridge, all switches off (its enable input); short: the zero
+        # voltage vector with the bridge switching
+        off = self._enable is not None and self.sc.plant.safe_state == "open"
+        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0 if off else 1.0)
 
     def full_input(self, u: tuple[float, ...], t_load: float) -> tuple[float, ...]:
         return (*u, t_load)

@@ -44,10 +44,14 @@ VARIABLES: tuple[tuple[str, int, str, str, str, float | None, str], ...] = (
     ("b", 6, "parameter", "fixed", "N.m.s/rad", _P.b, "viscous friction"),
     ("omega_m0", 7, "parameter", "fixed", "rad/s", 0.0, "initial speed"),
     ("theta_m0", 8, "parameter", "fixed", "rad", 0.0, "initial angle"),
+    ("v_dc", 9, "parameter", "fixed", "V", 300.0, "DC link, which the open bridge's diodes "
+     "rectify into"),
     ("u_a", 10, "input", "continuous", "V", 0.0, "phase a voltage to the star point"),
     ("u_b", 11, "input", "continuous", "V", 0.0, "phase b voltage"),
     ("u_c", 12, "input", "continuous", "V", 0.0, "phase c voltage"),
     ("t_load", 13, "input", "continuous", "N.m", 0.0, "load torque"),
+    ("output_enable", 14, "input", "continuous", "1", 1.0, "1: the bridge applies u_a..u_c; "
+     "0: every switch off, the freewheeling diodes"),
     ("theta_m", 20, "output", "continuous", "rad", None, "mechanical angle"),
     ("omega_m", 21, "output", "continuous", "rad/s", None, "mechanical speed"),
     ("i_a", 22, "output", "continuous", "A", None, "phase a current"),

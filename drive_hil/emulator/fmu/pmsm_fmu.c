@@ -114,7 +114,7 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_prior) {
   Model *m = c;
   if (!(h > 0.0)) return fmi2Error;
-  step(m, h);
+  advance(m, h);
   m->time = t + h;
   outputs(m);
   return fmi2OK;

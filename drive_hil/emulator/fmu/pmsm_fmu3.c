@@ -82,7 +82,7 @@ fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 t, fmi3Float64 h, fmi3Boolean 
                       fmi3Boolean *early_return, fmi3Float64 *last_time) {
   Model *m = c;
   if (!(h > 0.0)) return fmi3Error;
-  step(m, h);
+  advance(m, h);
   m->time = t + h;
   outputs(m);
   *event_needed = fmi3False;
