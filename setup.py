@@ -15,8 +15,10 @@ FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=gnu11", "-Wall",
 
 def compiled(name: str, source: str) -> Extension:
     # drive_hil/wire/cwire.h: the wire in C, shared by both extensions
-    return Extension(name, sources=[source], include_dirs=["drive_hil/wire"],
-                     depends=["drive_hil/wire/cwire.h"], extra_compile_args=FLAGS,
+    return Extension(name, sources=[source],
+                     include_dirs=["drive_hil/wire", "drive_hil/emulator"],
+                     depends=["drive_hil/wire/cwire.h", "drive_hil/emulator/pmsm_plant.h"],
+                     extra_compile_args=FLAGS,
                      libraries=["m"], optional=True)
 
 

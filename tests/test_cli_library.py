@@ -106,8 +106,8 @@ def test_the_wheel_ships_the_dbc_the_scenarios_and_one_package(wheel: Path) -> N
     for s in (ROOT / "scenarios").glob("*.toml"):
         assert f"drive_hil/data/scenarios/{s.name}" in names
     assert "drive_hil/emulator/node.py" in names and "drive_hil/controller/node.py" in names
-    for src in ("pmsm_core.h", "pmsm_fmu.c", "pmsm_fmu3.c"):  # the reference FMU builds anywhere
-        assert f"drive_hil/emulator/fmu/{src}" in names
+    for src in ("fmu/pmsm_core.h", "fmu/pmsm_fmu.c", "fmu/pmsm_fmu3.c", "pmsm_plant.h"):
+        assert f"drive_hil/emulator/{src}" in names  # the reference FMU builds anywhere
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert tops == {"drive_hil"}  # nothing a user's controller.py or emulator.py can shadow
 

@@ -54,7 +54,7 @@ def fmu_path(path: str) -> Path:
         return p
     from drive_hil.emulator.fmu import build
 
-    source = b"".join((build.HERE / n).read_bytes() for n in build.SOURCES["2.0"])
+    source = b"".join(src.read_bytes() for src in build.SOURCES["2.0"])
     source += build.model_description().encode()
     tag = hashlib.sha256(source).hexdigest()[:16]
     cache = Path.home() / ".cache" / "drive-hil" / "fmu"

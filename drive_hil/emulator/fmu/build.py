@@ -1,7 +1,8 @@
 """``python -m drive_hil.emulator.fmu.build OUT.fmu [--fmi 3.0]``: drive-hil's PMSM as an
 FMI 2.0 (or 3.0) co-simulation FMU, built here with the C compiler.
 
-The FMU is the C of ``pmsm_core.h`` (the native plant's arithmetic, ``-ffp-contract=off``)
+The FMU is the C of ``pmsm_core.h`` on the compiled engine's PMSM (``../pmsm_plant.h``: the
+native plant's arithmetic, ``-ffp-contract=off``)
 behind the FMI 2.0 API (``pmsm_fmu.c``) or the FMI 3.0 one (``pmsm_fmu3.c``), and a
 modelDescription.xml written from :data:`VARIABLES` and the defaults of
 :class:`drive_hil.models.pmsm.PmsmParams`. It carries its sources, so a tool can rebuild it on
@@ -28,7 +29,10 @@ from drive_hil.models.pmsm import PmsmParams
 MODEL = "drive_hil_pmsm"
 HERE = Path(__file__).parent
 SOURCE = HERE / "pmsm_fmu.c"
-SOURCES = {"2.0": ("pmsm_fmu.c", "pmsm_core.h"), "3.0": ("pmsm_fmu3.c", "pmsm_core.h")}
+#: the C of each FMI version: its API first, then the model (pmsm_plant.h is the compiled
+#: engine's PMSM, shared)
+_MODEL = (HERE / "pmsm_core.h", HERE.parent / "pmsm_plant.h")
+SOURCES = {"2.0": (HERE / "pmsm_fmu.c", *_MODEL), "3.0": (HERE / "pmsm_fmu3.c", *_MODEL)}
 #: a fixed GUID: the FMU's identity, which the binary checks at instantiation
 GUID = str(uuid.uuid5(uuid.NAMESPACE_URL, "https://drive-hil/fmu/pmsm/1"))
 
@@ -203,9 +207,9 @@ def build(out: str | Path, params: PmsmParams = _P, cc: str | None = None,
     headers = fmi_headers()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        for name in SOURCES[fmi]:
-            shutil.copy(HERE / name, work / name)
-        main_c = work / SOURCES[fmi][0]
+        for src in SOURCES[fmi]:
+            shutil.copy(src, work / src.name)
+        main_c = work / SOURCES[fmi][0].name
         if fmi == "3.0":
             (work / "pmsm_fmu3_stubs.h").write_text(fmi3_stubs(headers, main_c.read_text()))
         platform = "x86_64-linux" if fmi == "3.0" else "linux64"
