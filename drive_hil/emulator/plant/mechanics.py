@@ -24,6 +24,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from drive_hil.emulator.plant.events import illinois
+
 State = tuple[float, ...]
 #: a speed reaching zero, and a stuck rotor's breakaway, are located to these
 CROSSING_W = 1e-12  # rad/s
@@ -100,23 +102,8 @@ class _Passive:
         if g_a <= 0.0:
             return 0.0
         tol = CROSSING_W if mode != 0 else CROSSING_NM
-        a, b, g_b, side, t = 0.0, h, g_end, 0, h
-        for _ in range(MAX_ITER):
-            t = (a * g_b - b * g_a) / (g_b - g_a)
-            g_t = self.guard(self.rk4(x, u, t, mode), u, mode)
-            if -tol < g_t < tol:
-                break
-            if g_t > 0.0:
-                a, g_a = t, g_t
-                if side == 1:
-                    g_b *= 0.5
-                side = 1
-            else:
-                b, g_b = t, g_t
-                if side == -1:
-                    g_a *= 0.5
-                side = -1
-        return t
+        return illinois(lambda t: self.guard(self.rk4(x, u, t, mode), u, mode), h, g_a,
+                        g_end, tol, MAX_ITER)
 
     def stop(self, x: State, u: tuple[float, ...]) -> tuple[State, int]:
         """The speed reached zero: the rotor stops there, and sticks or moves on."""

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from drive_hil.emulator.plant.events import illinois
 from drive_hil.emulator.plant.mechanics import PassiveLoad
 from drive_hil.models.pmsm import PmsmParams
 from drive_hil.models.transforms import dq_to_abc
@@ -292,25 +293,8 @@ def _locate(m: _Machine, x: State, h: float, tl: float, modes: Modes, event: int
     if g_a <= 0.0:
         return 0.0
     tol = CROSSING_A if event < 3 else (CROSSING_V if event < 6 else CROSSING_M)
-    a, b, g_b = 0.0, h, g_end
-    side = 0
-    t = h
-    for _ in range(MAX_ITER):
-        t = (a * g_b - b * g_a) / (g_b - g_a)
-        g_t = _guard(m, _rk4(m, x, t, tl, modes, None), modes, event, tl)
-        if -tol < g_t < tol:
-            break
-        if g_t > 0.0:
-            a, g_a = t, g_t
-            if side == 1:
-                g_b *= 0.5
-            side = 1
-        else:
-            b, g_b = t, g_t
-            if side == -1:
-                g_a *= 0.5
-            side = -1
-    return t
+    return illinois(lambda t: _guard(m, _rk4(m, x, t, tl, modes, None), modes, event, tl),
+                    h, g_a, g_end, tol, MAX_ITER)
 
 
 def _events(m: _Machine, modes: Modes) -> tuple[int, ...]:
