@@ -52,9 +52,6 @@ def _fmu_floor(path: str, rate: float, seconds: float, fifo: bool,
                priority: int) -> dict[str, Any]:
     """A Python absolute-deadline loop that steps an FMU plant (the default mapping, the
     PMSM's machine) once per tick, as the Python engine would: its late ticks."""
-    import select
-    import time
-
     from drive_hil.config import MotorConfig, PlantConfig, Scenario
     from drive_hil.emulator.adapters.fmu import FmuAdapter
     from drive_hil.models.fmu import FmuParams
@@ -64,22 +61,15 @@ def _fmu_floor(path: str, rate: float, seconds: float, fifo: bool,
                   motor=MotorConfig(kind="fmu", params=FmuParams(path=path)),
                   plant=PlantConfig(safe_state="short"))
     plant = FmuAdapter(sc)
-    step, x = plant.stepper(), plant.initial()
+    step, state = plant.stepper(), [plant.initial()]
     u = plant.full_input(plant.command(10.0, -5.0, -5.0)[0], 0.0)
+
+    def tick() -> None:
+        state[0] = step(state[0], u)
+
     n = max(1, round(rate * seconds))
-    period = round(1e9 / rate)
-    late_n = worst = 0
     with RigPriority(priority if fifo else None):
-        due = time.perf_counter_ns()
-        for _ in range(n):
-            due += period
-            rem = due - time.perf_counter_ns()
-            if rem > 0:
-                select.select([], [], [], rem * 1e-9)
-            late = time.perf_counter_ns() - due
-            worst = max(worst, late)
-            late_n += late > period
-            x = step(x, u)
+        late_n, worst = engine._python_timer_floor(rate, n, tick)
     return {"ticks": n, "late": late_n, "late_rate": late_n / n,
             "worst_late_us": round(worst * 1e-3, 1)}
 

@@ -24,6 +24,7 @@ and the report's ``engine`` says which ran and why.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -761,7 +762,10 @@ def timer_floor(rate_hz: float, seconds: float, fifo: bool = False) -> dict[str,
             "worst_late_us": round(worst * 1e-3, 1), "sched_fifo": bool(on), "loop": how}
 
 
-def _python_timer_floor(rate_hz: float, n: int) -> tuple[int, int]:
+def _python_timer_floor(rate_hz: float, n: int,
+                        work: Callable[[], object] | None = None) -> tuple[int, int]:
+    """Ticks of a Python absolute-deadline loop woken more than a period late, and the worst
+    lateness [ns]; ``work()`` (if given) runs in each tick, as a plant step would."""
     import select
 
     period = round(1e9 / rate_hz)
@@ -776,4 +780,6 @@ def _python_timer_floor(rate_hz: float, n: int) -> tuple[int, int]:
         worst = max(worst, late)
         if late > period:
             late_n += 1
+        if work is not None:
+            work()
     return late_n, worst
