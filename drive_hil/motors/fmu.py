@@ -8,17 +8,16 @@ docs/fmu.md.
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from drive_hil.config import Scenario
 from drive_hil.errors import ConfigError
 from drive_hil.models.fmu import FmuParams, as_pmsm
-from drive_hil.models.pmsm import PmsmControllerSettings, PmsmCriteria
 from drive_hil.motors import pmsm as pmsm_kind
 from drive_hil.motors import register
-from drive_hil.motors.base import MotorKind, Series, Trace
+from drive_hil.motors.base import Series, Trace
 
 
 def estimates(sc: Scenario, series: Series, trace: Trace) -> dict[str, Any]:
@@ -54,7 +53,10 @@ if TYPE_CHECKING:  # mypy checks the factories named below against the nodes' Pr
     _plant: PlantFactory = FmuAdapter
     _stage: StageFactory = FmuStage
 
-KIND = register(MotorKind(
+# the PMSM's entry (its series, tables, criteria, limits, datasheet), with the FMU's plant,
+# table and checks in place of the PMSM's
+KIND = register(dataclasses.replace(
+    pmsm_kind.KIND,
     name="fmu",
     description="a motor handed over as an FMU (FMI 2.0 or 3.0 co-simulation through "
                 "fmpy), driven as seed 001's PMSM",
@@ -62,18 +64,11 @@ KIND = register(MotorKind(
     plant="drive_hil.emulator.adapters.fmu:FmuAdapter",
     stage="drive_hil.controller.stages.fmu:FmuStage",
     estimates=estimates,
-    current_series=("i_d", "i_q"),
-    voltage_series=("u_d", "u_q"),
-    speed_companion=("i_d", "i_d_a"),
     estimates_plot=estimates_plot,
-    controller_table=PmsmControllerSettings,
-    criteria_table=PmsmCriteria,
-    tracking_criteria=pmsm_kind.tracking_criteria,
-    max_phase_voltage=lambda v_dc: v_dc / math.sqrt(3.0),
+    driftable={},  # an FMU's parameters are its own
     check=check,
     preflight="drive_hil.emulator.adapters.fmu:preflight",
     plant_variables="drive_hil.emulator.adapters.fmu:variables",
     units={**pmsm_kind.KIND.units,
            "path": ("", "", "the .fmu file, or builtin:pmsm (drive-hil's PMSM as an FMU)")},
-    conventions=pmsm_kind.KIND.conventions,
 ))
