@@ -81,3 +81,39 @@ def skip_if_the_rig_overran(rep: dict[str, Any]) -> None:
     if rep.get("ended_by") == "rig_overrun":
         rig = [p for p in rep.get("problems", []) if p.startswith("rig:")]
         pytest.skip(f"the host stalled the rig: {rig[0] if rig else 'rig_overrun'}")
+
+
+def run_example_controller(tmp_path: Any, scenario: str, sets: list[str],
+                           emulator_sets: tuple[str, ...] | list[str] = ()
+                           ) -> tuple[Any, dict[str, Any]]:
+    """examples/python_controller (the DBC and `describe --json` of ``scenario`` with
+    ``sets`` only) against `drive-hil emulator` alone (``sets`` and ``emulator_sets``), in a
+    private network namespace; returns (the shell's CompletedProcess, report.json). The
+    shell prints "ctrl=C emu=E", both exit statuses."""
+    import json
+    import shlex
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from drive_hil.host import netns
+
+    root = Path(__file__).resolve().parent.parent
+    cli = [sys.executable, "-m", "drive_hil.cli"]
+    sheet, dbc = tmp_path / "motor.json", tmp_path / "drive.dbc"
+    sheet.write_text(subprocess.run([*cli, "describe", scenario, "--json", *sets],
+                                    capture_output=True, text=True, timeout=120,
+                                    cwd=root, check=True).stdout)
+    subprocess.run([*cli, "dbc", "--scenario", scenario, "-o", str(dbc)], timeout=120,
+                   cwd=root, check=True, capture_output=True)
+    group = "239.74.163.2"
+    emu = shlex.join([*cli, "emulator", scenario, *sets, *emulator_sets, "--bus",
+                      f"udp_multicast:{group}", "--report", "--out", str(tmp_path / "run")])
+    ctrl = shlex.join([sys.executable, str(root / "examples" / "python_controller" /
+                                           "controller.py"), "--dbc", str(dbc), "--datasheet",
+                       str(sheet), "--interface", "udp_multicast", "--channel", group])
+    script = f"{emu} & {ctrl}; c=$?; wait $!; e=$?; echo ctrl=$c emu=$e"
+    r = subprocess.run([*netns.unshare_argv(), "sh", "-c", script], capture_output=True,
+                       text=True, timeout=300, cwd=root)
+    report = tmp_path / "run" / "report.json"
+    return r, (json.loads(report.read_text()) if report.exists() else {})

@@ -374,26 +374,17 @@ def test_a_controller_written_from_the_docs_passes_and_meets_the_emulators_fault
         tmp_path: Path) -> None:
     """examples/python_controller: the DBC and `describe --json` only (no identification
     runs), against `drive-hil emulator` alone, with a command drop the emulator applies."""
-    import json
-
     from drive_hil.host import netns
+
+    from .helpers import run_example_controller
 
     if not netns.available():
         pytest.skip("no private network namespace")
-    sheet, dbc = tmp_path / "motor.json", tmp_path / "drive.dbc"
-    sheet.write_text(_cli("describe", "pmsm_known", "--json").stdout)
-    assert _cli("dbc", "--scenario", "pmsm_known", "-o", str(dbc)).returncode == 0
-    group = "239.74.163.2"
-    script = (f"{DRIVE_HIL} emulator pmsm_known --bus udp_multicast:{group} --report "
-              f"--out {tmp_path / 'run'} --set 'faults=[{{kind=\"drop\", target=\"command\", "
-              f"start_s=0.2, probability=0.02}}]' --set criteria.lost_frames=1000 & "
-              f"{sys.executable} {ROOT / 'examples' / 'python_controller' / 'controller.py'} "
-              f"--dbc {dbc} --datasheet {sheet} --interface udp_multicast --channel {group}; "
-              "c=$?; wait $!; e=$?; echo ctrl=$c emu=$e")
-    r = subprocess.run([*netns.unshare_argv(), "sh", "-c", script], capture_output=True,
-                       text=True, timeout=300, cwd=tmp_path)
+
+    r, rep = run_example_controller(tmp_path, "pmsm_known", [], [
+        "--set", 'faults=[{kind="drop", target="command", start_s=0.2, probability=0.02}]',
+        "--set", "criteria.lost_frames=1000"])
     assert "ctrl=0 emu=0" in r.stdout, r.stdout + r.stderr
-    rep = json.loads((tmp_path / "run" / "report.json").read_text())
     assert rep["passed"] is True, (rep["criteria"], rep["problems"])
     (fault,) = rep["faults"]
     assert fault["injected"] > 0 and fault["detected"] == fault["injected"]

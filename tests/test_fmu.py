@@ -240,21 +240,11 @@ def test_without_fmpy_the_kind_says_which_extra(tmp_path: Path) -> None:
 def test_a_controller_written_from_the_docs_passes_on_the_fmu(tmp_path: Path) -> None:
     """examples/python_controller (the DBC and `describe --json` only) against `drive-hil
     emulator` alone on the reference FMU: the controller cannot tell the plant apart."""
-    fmu_sets = ["--set", 'motor.kind="fmu"', "--set", 'plant.safe_state="short"']
-    sheet, dbc = tmp_path / "motor.json", tmp_path / "drive.dbc"
-    sheet.write_text(cli("describe", "pmsm_known", "--json", *fmu_sets).stdout)
-    assert cli("dbc", "--scenario", "pmsm_known", "-o", str(dbc)).returncode == 0
-    group = "239.74.163.2"
-    sets = " ".join(f"'{a}'" for a in fmu_sets)
-    script = (f"{sys.executable} -m drive_hil.cli emulator pmsm_known {sets} --bus "
-              f"udp_multicast:{group} --report --out {tmp_path / 'run'} & "
-              f"{sys.executable} {ROOT / 'examples' / 'python_controller' / 'controller.py'} "
-              f"--dbc {dbc} --datasheet {sheet} --interface udp_multicast --channel {group}; "
-              "c=$?; wait $!; e=$?; echo ctrl=$c emu=$e")
-    r = subprocess.run([*netns.unshare_argv(), "sh", "-c", script], capture_output=True,
-                       text=True, timeout=300, cwd=ROOT)
+    from .helpers import run_example_controller
+
+    r, rep = run_example_controller(tmp_path, "pmsm_known", [
+        "--set", 'motor.kind="fmu"', "--set", 'plant.safe_state="short"'])
     assert "ctrl=0 emu=0" in r.stdout, r.stdout + r.stderr
-    rep = json.loads((tmp_path / "run" / "report.json").read_text())
     assert rep["passed"] is True and rep["datasheet"]["motor"]["kind"] == "fmu"
 
 
