@@ -10,6 +10,11 @@ class HilError(Exception):
     """Base class of drive-hil's user-facing errors."""
 
 
+class PlantError(HilError):
+    """The plant failed mid-run (an FMU whose step returned an error): the rig's failure;
+    the run ends with the outputs off and its records kept."""
+
+
 class ConfigError(HilError):
     """A bad scenario file, --set override or command-line value."""
 

@@ -148,6 +148,10 @@ def problems_of(sc: Scenario, emu: EmulatorSummary | None, ctrl: ControllerSumma
     safe = emu.get("safe_state") or {}
     if reason == "rig_overrun":
         out.append(rig_overrun_problem(sc, emu))
+    elif reason == "plant_error":
+        why = next((e.get("reason", "") for e in emu.get("events") or []
+                    if e.get("event") == "plant_error"), "")
+        out.append(f"rig: the plant failed: {why}")
     elif reason == "no_controller":
         out.append("controller: " + (safe.get("reason") or "no controller answered within "
                                      f"{sc.run.startup_timeout_s:g} s"))
@@ -310,7 +314,7 @@ def verdict_first(report: dict[str, Any]) -> dict[str, Any]:
 
 
 #: how an emulator run ends by the rig's own failure
-RIG_ENDINGS = ("rig_overrun", "record_error")
+RIG_ENDINGS = ("rig_overrun", "record_error", "plant_error")
 
 
 def judged_problems(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary | None,

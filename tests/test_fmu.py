@@ -259,3 +259,32 @@ def test_doctor_measures_the_fmu_plants_floor() -> None:
     assert [f["rate_hz"] for f in rows] == [500, 1000]
     assert [f["ticks"] for f in rows] == [25, 50]
     assert set(res["fmu_rates_held_hz"]) <= {500, 1000}
+
+
+def test_an_fmu_whose_binary_does_not_load_is_one_line(fmu: Path) -> None:
+    bad = fmu.parent / "garbage.fmu"
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(bad, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            dst.writestr(item, b"not a shared object" if item.filename.endswith(".so")
+                         else data)
+    r = cli("run", "pmsm_seed_fmu", "--set", f'motor.fmu.path="{bad}"',
+            "--out", str(fmu.parent / "garbage"))
+    assert r.returncode == 2 and "the FMU did not start" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_an_fmu_that_fails_mid_run_is_the_rigs_failure_with_its_records(
+        tmp_path: Path) -> None:
+    """The FMU's doStep returns an error from 20 ms on: the run ends there as the rig's
+    (exit 3, never the controller's), with the outputs off and the trace up to then."""
+    failing = build.build(tmp_path / "failing.fmu", defines=("DRIVE_HIL_FMU_FAIL_AT=0.02",))
+    rep = api.run_in_process("pmsm_seed_fmu", out=tmp_path / "run",
+                             overrides=[f'motor.fmu.path="{failing}"'])
+    assert rep["ended_by"] == "plant_error" and rep["exit_status"] == 3, rep.problems
+    assert rep["failed_side"] == "rig"
+    (line,) = [p for p in rep.problems if "plant failed" in p]
+    assert re.match(r"rig: the plant failed: the FMU's doStep at 0\.020\d* s failed", line), line
+    assert not any(p.startswith("controller:") for p in rep.problems), rep.problems
+    trace = np.load(tmp_path / "run" / "trace.npz")
+    assert abs(trace["t"][-1] - 0.02) <= 1e-4 + 1e-12  # the rows up to the failure

@@ -35,7 +35,7 @@ import numpy as np
 from drive_hil.config import Scenario
 from drive_hil.emulator.adapters import PlantAdapter
 from drive_hil.emulator.load import LoadProfile
-from drive_hil.errors import Interrupted
+from drive_hil.errors import Interrupted, PlantError
 from drive_hil.faults import FaultReactions, PlantFaults, WireFaults
 from drive_hil.records import MemoryRecorder, RecordError, StreamRecorder
 from drive_hil.summaries import EmulatorSummary, SafeState
@@ -614,6 +614,20 @@ class EmulatorNode:
             return self._interrupted(stop.signum)
         except RecordError as exc:
             return self._record_failed(exc)
+        except PlantError as exc:
+            return self._plant_failed(exc)
+
+    def _plant_failed(self, exc: PlantError) -> EmulatorResult:
+        """The plant failed (an FMU's step): the rig's failure, not the controller's.
+        Outputs off, the controller told, the records up to then kept."""
+        if self.state is not self.S.SAFE_STATE:
+            self.state, self.fault = self.S.SAFE_STATE, self.F.NONE
+        self.events.append({"at_s": round(self.cycle * self.dt, 9), "event": "plant_error",
+                            "reason": str(exc)})
+        with contextlib.suppress(OSError, Interrupted):
+            for _ in range(3):
+                self._send_status(self.cycle * self.dt)
+        return self._result("plant_error", self.rec.rows_recorded())
 
     def _record_failed(self, exc: RecordError) -> EmulatorResult:
         """A record could not be written (a full disk): the rig's failure, not the

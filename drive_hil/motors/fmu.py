@@ -67,7 +67,7 @@ KIND = register(dataclasses.replace(
     estimates_plot=estimates_plot,
     driftable={},  # an FMU's parameters are its own
     check=check,
-    preflight="drive_hil.emulator.adapters.fmu:preflight",
+    preflight="drive_hil.emulator.adapters.fmu:preflight_start",
     plant_variables="drive_hil.emulator.adapters.fmu:variables",
     units={**pmsm_kind.KIND.units,
            "path": ("", "", "the .fmu file, or builtin:pmsm (drive-hil's PMSM as an FMU)")},

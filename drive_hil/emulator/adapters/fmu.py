@@ -10,6 +10,7 @@ pairs. The sensors read the FMU's phase currents, angle and speed as it gives th
 from __future__ import annotations
 
 import atexit
+import contextlib
 import hashlib
 import math
 import os
@@ -23,7 +24,7 @@ from typing import Any
 from drive_hil.config import Scenario
 from drive_hil.emulator.inverter import limit_star_voltage
 from drive_hil.emulator.plant import pmsm
-from drive_hil.errors import ConfigError
+from drive_hil.errors import ConfigError, PlantError
 from drive_hil.models.fmu import BUILTIN, FmuParams
 from drive_hil.models.pmsm import ESTIMATE_SETS
 from drive_hil.models.transforms import abc_to_dq, inverse_clarke
@@ -111,12 +112,10 @@ def check_mapping(md: Any, cfg: FmuParams) -> dict[str, Any]:
     return roles
 
 
-def preflight(sc: Scenario) -> None:
-    """Before any node starts: fmpy is there, the FMU is (built and) readable, and its
-    mapping holds (:func:`check_mapping`)."""
-    fmpy = fmpy_module()
-    path = fmu_path(sc.plant_params().path)
-    check_mapping(_model_description(fmpy, path), sc.plant_params())
+def preflight_start(sc: Scenario) -> None:
+    """Before any node starts: the FMU loads, starts with the scenario's parameters, and
+    its mapping holds (one line where it does not)."""
+    FmuAdapter(sc).close()
 
 
 def variables(sc: Scenario) -> list[dict[str, Any]]:
@@ -156,36 +155,41 @@ class FmuAdapter:
         path = fmu_path(self.cfg.path)
         md = _model_description(fmpy, path)
         self.roles = check_mapping(md, self.cfg)
-        self._dir = tempfile.mkdtemp(prefix="drive-hil-fmu-")
-        atexit.register(shutil.rmtree, self._dir, True)
-        fmpy.extract(str(path), self._dir)
-        r = self.roles
-        if md.fmiVersion == "3.0":
-            f = fmpy.fmi3.FMU3Slave(guid=md.guid, unzipDirectory=self._dir,
-                                    modelIdentifier=md.coSimulation.modelIdentifier,
-                                    instanceName="drive-hil")
-            f.instantiate()
-            f.enterInitializationMode(startTime=0.0)
-            self._set, self._get, set_int = f.setFloat64, f.getFloat64, f.setInt32
-        else:
-            f = fmpy.fmi2.FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
-                                    modelIdentifier=md.coSimulation.modelIdentifier,
-                                    instanceName="drive-hil")
-            f.instantiate()
-            f.setupExperiment(startTime=0.0)
-            f.enterInitializationMode()
-            self._set, self._get, set_int = f.setReal, f.getReal, f.setInteger
-        self.fmu = f
-        for key, v in r.items():
-            if key.startswith("par_"):
-                self._set([v.valueReference], [float(getattr(self.params, key[4:]))])
-        if "initial_speed" in r:
-            self._set([r["initial_speed"].valueReference], [sc.plant.initial_speed_rpm * RPM])
-        if "substeps" in r:
-            set_int([r["substeps"].valueReference], [sc.plant.substeps])
-        if "dc_link" in r:
-            self._set([r["dc_link"].valueReference], [sc.plant.v_dc])
-        f.exitInitializationMode()
+        try:  # fmpy raises plain exceptions for an FMU that does not load or start
+            self._dir = tempfile.mkdtemp(prefix="drive-hil-fmu-")
+            atexit.register(shutil.rmtree, self._dir, True)
+            fmpy.extract(str(path), self._dir)
+            r = self.roles
+            if md.fmiVersion == "3.0":
+                f = fmpy.fmi3.FMU3Slave(guid=md.guid, unzipDirectory=self._dir,
+                                        modelIdentifier=md.coSimulation.modelIdentifier,
+                                        instanceName="drive-hil")
+                f.instantiate()
+                f.enterInitializationMode(startTime=0.0)
+                self._set, self._get, set_int = f.setFloat64, f.getFloat64, f.setInt32
+            else:
+                f = fmpy.fmi2.FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
+                                        modelIdentifier=md.coSimulation.modelIdentifier,
+                                        instanceName="drive-hil")
+                f.instantiate()
+                f.setupExperiment(startTime=0.0)
+                f.enterInitializationMode()
+                self._set, self._get, set_int = f.setReal, f.getReal, f.setInteger
+            self.fmu = f
+            for key, v in r.items():
+                if key.startswith("par_"):
+                    self._set([v.valueReference], [float(getattr(self.params, key[4:]))])
+            if "initial_speed" in r:
+                self._set([r["initial_speed"].valueReference],
+                          [sc.plant.initial_speed_rpm * RPM])
+            if "substeps" in r:
+                set_int([r["substeps"].valueReference], [sc.plant.substeps])
+            if "dc_link" in r:
+                self._set([r["dc_link"].valueReference], [sc.plant.v_dc])
+            f.exitInitializationMode()
+        except Exception as exc:
+            why = " ".join(str(exc).split())
+            raise ConfigError(f"motor.fmu.path: {path}: the FMU did not start ({why})") from exc
         self._in = [r[k].valueReference for k in ("u_a", "u_b", "u_c", "t_load")]
         self._enable = r["output_enable"].valueReference if "output_enable" in r else None
         if self._enable is not None:
@@ -206,18 +210,27 @@ class FmuAdapter:
     def initial(self) -> tuple[float, ...]:
         return self._x
 
+    def close(self) -> None:
+        """Terminate and free the FMU instance."""
+        with contextlib.suppress(Exception):
+            self.fmu.terminate()
+            self.fmu.freeInstance()
+
     def stepper(self) -> Callable[..., Any]:
         dt, f, inputs, peak = self.sc.run.control_period_s, self.fmu, self._in, self.peak
         put, with_enable = self._set, self._enable is not None
 
         def step(x: tuple[float, ...], u: tuple[float, ...]) -> tuple[float, ...]:
             # u: three phase voltages, u_alpha, u_beta, the enable, the load torque
-            put(inputs, [u[0], u[1], u[2], u[6], u[5]] if with_enable
-                else [u[0], u[1], u[2], u[6]])
-            # fmpy raises on an error status; FMI 3.0 also says whether the FMU must stop
-            done = f.doStep(currentCommunicationPoint=self._t, communicationStepSize=dt)
+            try:
+                put(inputs, [u[0], u[1], u[2], u[6], u[5]] if with_enable
+                    else [u[0], u[1], u[2], u[6]])
+                # fmpy raises on an error status; FMI 3.0 also says whether the FMU must stop
+                done = f.doStep(currentCommunicationPoint=self._t, communicationStepSize=dt)
+            except Exception as exc:  # fmpy's FMICallException: the FMU's own failure
+                raise PlantError(f"the FMU's doStep at {self._t:g} s failed: {exc}") from exc
             if isinstance(done, tuple) and done[1]:
-                raise RuntimeError(f"the FMU asked to terminate at {self._t:g} s")
+                raise PlantError(f"the FMU asked to terminate at {self._t:g} s")
             self._t += dt
             y = self._read()
             # an FMU shows its state at the communication points only: the trips see those

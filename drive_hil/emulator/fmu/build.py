@@ -195,9 +195,9 @@ def fmi_headers() -> Path:
 
 
 def build(out: str | Path, params: PmsmParams = _P, cc: str | None = None,
-          fmi: str = "2.0") -> Path:
+          fmi: str = "2.0", defines: tuple[str, ...] = ()) -> Path:
     """Compile the reference FMU for FMI ``fmi`` (2.0 or 3.0) into ``out`` (a .fmu file)
-    and return its path."""
+    and return its path; ``defines``: extra ``-D`` macros (the tests' failing FMU)."""
     if fmi not in SOURCES:
         raise ConfigError(f"the reference FMU is built for FMI 2.0 or 3.0, not {fmi}")
     out = Path(out)
@@ -216,7 +216,8 @@ def build(out: str | Path, params: PmsmParams = _P, cc: str | None = None,
         lib = work / f"{MODEL}.so"
         cmd = [compiler, "-shared", "-fPIC", "-O2", "-ffp-contract=off", "-fno-fast-math",
                "-std=gnu11", f'-DDRIVE_HIL_FMU_GUID="{{{GUID}}}"', f"-I{headers}",
-               f"-I{work}", str(main_c), "-o", str(lib), "-lm"]
+               f"-I{work}", *(f"-D{d}" for d in defines), str(main_c), "-o", str(lib),
+               "-lm"]
         r = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if r.returncode != 0:
             raise ConfigError(f"the reference FMU did not compile: {r.stderr.strip()}")

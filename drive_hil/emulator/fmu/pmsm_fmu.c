@@ -114,6 +114,9 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_prior) {
   Model *m = c;
   if (!(h > 0.0)) return fmi2Error;
+#ifdef DRIVE_HIL_FMU_FAIL_AT /* tests only: an FMU whose step fails from this time on */
+  if (t >= DRIVE_HIL_FMU_FAIL_AT) return fmi2Error;
+#endif
   advance(m, h);
   m->time = t + h;
   outputs(m);
