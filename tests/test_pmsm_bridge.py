@@ -96,7 +96,8 @@ def test_zero_crossings_inside_a_step_keep_the_rk4_order() -> None:
     for n in (4, 8, 16):
         xs, _ = coast(60.0, x0, 0.004, substeps=n)
         errs.append(max(abs(a - b) for a, b in zip(xs[-1], ref[-1], strict=True)))
-    assert errs[0] / errs[1] > 8 and errs[1] / errs[2] > 8, errs
+    # fourth order gives 16 (measured 15.7 and 15.1); third order would give 8
+    assert errs[0] / errs[1] > 12 and errs[1] / errs[2] > 12, errs
 
 
 def test_short_circuit_brakes_with_the_analytic_torque() -> None:
