@@ -288,3 +288,13 @@ def test_an_fmu_that_fails_mid_run_is_the_rigs_failure_with_its_records(
     assert not any(p.startswith("controller:") for p in rep.problems), rep.problems
     trace = np.load(tmp_path / "run" / "trace.npz")
     assert abs(trace["t"][-1] - 0.02) <= 1e-4 + 1e-12  # the rows up to the failure
+
+
+def test_builtin_fmu_where_the_cache_cannot_be_written_is_one_line() -> None:
+    import os
+
+    r = subprocess.run([sys.executable, "-m", "drive_hil.cli", "describe", "pmsm_seed_fmu"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT,
+                       env={**os.environ, "HOME": "/proc"})  # /proc takes no directory
+    assert r.returncode == 2 and "cannot write the reference FMU" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -1,5 +1,6 @@
-"""A motor handed over as an FMU (FMI 2.0 or 3.0 co-simulation), behind the PMSM's two-level bridge,
-as the emulator node drives it. fmpy (the ``[fmu]`` extra) loads and steps it. docs/fmu.md.
+"""A motor handed over as an FMU (FMI 2.0 or 3.0 co-simulation), behind the PMSM's two-level
+bridge, as the emulator node drives it. fmpy (the ``[fmu]`` extra) loads and steps it.
+docs/fmu.md.
 
 The FMU holds its own state. The adapter's state is what the FMU's outputs say:
 (i_d, i_q, omega_m, theta_m), with the currents in the rotor frame of the machine's pole
@@ -32,8 +33,8 @@ from drive_hil.units import RPM
 
 #: the units a mapped variable may declare (where it declares one)
 UNITS = {"u_a": "V", "u_b": "V", "u_c": "V", "t_load": "N.m", "output_enable": "1",
-         "theta_m": "rad",
-         "omega_m": "rad/s", "i_a": "A", "i_b": "A", "i_c": "A", "t_e": "N.m"}
+         "theta_m": "rad", "omega_m": "rad/s", "i_a": "A", "i_b": "A", "i_c": "A",
+         "t_e": "N.m"}
 
 
 def fmpy_module() -> Any:
@@ -62,8 +63,13 @@ def fmu_path(path: str) -> Path:
     out = cache / f"{build.MODEL}-{tag}.fmu"
     if not out.is_file():
         tmp = cache / f".{out.name}.{os.getpid()}.{uuid.uuid4().hex}"  # one per builder
-        build.build(tmp)
-        tmp.replace(out)  # atomic: a parallel run sees the whole file or none
+        try:
+            build.build(tmp)
+            tmp.replace(out)  # atomic: a parallel run sees the whole file or none
+        except OSError as exc:  # a read-only home, a full disk
+            tmp.unlink(missing_ok=True)
+            raise ConfigError(f"motor.fmu.path {BUILTIN}: cannot write the reference FMU "
+                              f"into {cache} ({exc.strerror or exc})") from exc
     return out
 
 
