@@ -220,9 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         # a node writes spool files, never a log: python-can's MF4 writer (asammdf, pandas:
         # most of a second of start-up) is kept out of the process before `import can`
         sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
-    ap = build_parser(analysis=not node)
-    args = ap.parse_args(args_list)
-    try:
+    try:  # a Ctrl-C while the parser is built is an interrupt too, not a traceback
+        args = build_parser(analysis=not node).parse_args(args_list)
         return _dispatch(args, args_list)
     except HilError as exc:
         print(f"drive-hil: error: {exc}", file=sys.stderr)

@@ -449,12 +449,15 @@ def _run_forwarding(cmd: list[str], env: dict[str, str]) -> int:
         with contextlib.suppress(ProcessLookupError):
             proc.send_signal(signum)
 
-    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, forward)
     try:
         code = proc.wait()
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        # the run has ended and its status is ours: a signal from now on (a sweep's stop
+        # that crossed the run's end) must not turn that status into death by the signal
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
     return 128 - code if code < 0 else code
 
 

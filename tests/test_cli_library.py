@@ -279,6 +279,21 @@ def test_ctrl_c_stops_a_sweep_keeps_what_ran_and_writes_the_summary(tmp_path: Pa
     assert not (out / "seed=6").exists()  # a queued run never started
 
 
+def test_a_stop_signal_after_the_forwarded_run_ended_keeps_its_status() -> None:
+    """The sweep's SIGINT can cross a run's end: the run outside the namespace has its
+    status by then and must exit with it, not die by the signal (CI saw exit -2)."""
+    script = ("import os, signal, sys\n"
+              "from drive_hil.runner import _run_forwarding\n"
+              "code = _run_forwarding([sys.executable, '-c', 'raise SystemExit(1)'], "
+              "dict(os.environ))\n"
+              "os.kill(os.getpid(), signal.SIGINT)\n"
+              "os.kill(os.getpid(), signal.SIGTERM)\n"
+              "sys.exit(code)\n")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, (r.returncode, r.stderr)
+
+
 @pytest.mark.netns
 @needs_netns
 def test_a_failed_sweep_row_says_why(tmp_path: Path) -> None:
