@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from drive_hil.config import limit, nonneg
+from drive_hil.config import choice, limit, nonneg
 
 #: EstimateSet value (DBC value table) -> the ControllerEstimates signals it carries
 ESTIMATE_SETS: dict[str, tuple[str, ...]] = {"PMSM": ("R_s_hat", "Psi_m_hat", "T_L_hat")}
@@ -86,6 +86,11 @@ class PmsmControllerSettings:
     k_id: float = field(default=1000.0, metadata=nonneg())
     #: integral of the i_d error (not in the paper; for periods well above 0.1 ms)
     k_id0: float = field(default=0.0, metadata=nonneg())
+    #: "continuous": seed 001's law and observer evaluated at each sample, as the paper
+    #: writes them; "sampled": both on the sampled plant (the held voltage vector turning
+    #: in the rotor frame over the period) and, in real time, on the currents predicted to
+    #: the next sample, where the command takes effect. For periods well above 0.1 ms
+    discretization: str = field(default="continuous", metadata=choice("continuous", "sampled"))
     estimate: PmsmEstimateSettings = field(default_factory=PmsmEstimateSettings)
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from drive_hil.controller.laws.pmsm_sampled import CurrentMap
 from drive_hil.models.pmsm import PmsmParams
 
 
@@ -88,15 +89,16 @@ class PmsmIolLaw:
         i_d_ref: float,
         t_load_hat: float = 0.0,
         dt_load_hat: float = 0.0,
+        current_map: CurrentMap | None = None,
     ) -> tuple[float, float]:
+        """``current_map``: the sampled plant's one-period map of the currents. Given, the
+        linearizing input makes the currents' mean rates over the coming period (their
+        change on that map, over dt) what the outer laws ask, instead of their rates at
+        the sample: the same law as dt goes to 0, without the bias a long period leaves."""
         m, g, a = self.model, self.gains, self._a
         r_s, psi_m = self.r_s, self.psi_m
         dl = m.l_d - m.l_q
-        flux = psi_m + dl * i_d
-        floor = g.singular_margin * abs(psi_m)
-        if abs(flux) < floor:
-            flux = math.copysign(floor, flux if flux else 1.0)
-        y2 = a * flux * i_q - (m.n_p / m.j) * t_load_hat - (m.b / m.j) * omega_e
+        flux, y2 = self.acceleration(omega_e, i_d, i_q, t_load_hat)
         self.y2 = y2
         if self.y1m is None:
             self.y1m, self.y2m, self.y3m = omega_e, y2, i_d
@@ -106,17 +108,21 @@ class PmsmIolLaw:
         e_model = omega_e - self.y1m
         self.model_error = (e_model, y2 - self.y2m, i_d - self.y3m)
         self._advance_model(w_ref, i_d_ref)
-        f3 = (-r_s * i_d + omega_e * m.l_q * i_q) / m.l_d
-        f2 = (
-            a * (flux * (-r_s * i_q - omega_e * (m.l_d * i_d + psi_m)) / m.l_q
-                 + dl * i_q * (-r_s * i_d + omega_e * m.l_q * i_q) / m.l_d)
-            - (m.b / m.j) * y2
-            - (m.n_p / m.j) * dt_load_hat
-        )
-        v_d = m.l_d * (u2 - f3)
-        alpha_q = a * flux / m.l_q
-        alpha_d = a * dl * i_q / m.l_d
-        v_q = (u1 - f2 - alpha_d * v_d) / alpha_q
+        if current_map is None:
+            f3 = (-r_s * i_d + omega_e * m.l_q * i_q) / m.l_d
+            f2 = (
+                a * (flux * (-r_s * i_q - omega_e * (m.l_d * i_d + psi_m)) / m.l_q
+                     + dl * i_q * (-r_s * i_d + omega_e * m.l_q * i_q) / m.l_d)
+                - (m.b / m.j) * y2
+                - (m.n_p / m.j) * dt_load_hat
+            )
+            v_d = m.l_d * (u2 - f3)
+            alpha_q = a * flux / m.l_q
+            alpha_d = a * dl * i_q / m.l_d
+            v_q = (u1 - f2 - alpha_d * v_d) / alpha_q
+        else:
+            v_d, v_q = self._sampled_input(current_map, i_d, i_q, flux, u1, u2, y2,
+                                           dt_load_hat)
         mag = math.hypot(v_d, v_q)
         self.saturated = mag > self.v_max
         if self.saturated:
@@ -127,6 +133,39 @@ class PmsmIolLaw:
             self.integral += e_model * self.dt
             self.integral_d += (i_d - i_d_ref) * self.dt
         return v_d, v_q
+
+    def acceleration(self, omega_e: float, i_d: float, i_q: float,
+                     t_load_hat: float) -> tuple[float, float]:
+        """(flux, y2): the flux term of the torque, kept off the singularity of eq. 8, and
+        y2 = d omega_e / dt on the controller's model with the estimated load."""
+        m = self.model
+        flux = self.psi_m + (m.l_d - m.l_q) * i_d
+        floor = self.gains.singular_margin * abs(self.psi_m)
+        if abs(flux) < floor:
+            flux = math.copysign(floor, flux if flux else 1.0)
+        return flux, self._a * flux * i_q - (m.n_p / m.j) * t_load_hat - (m.b / m.j) * omega_e
+
+    def _sampled_input(self, cm: CurrentMap, i_d: float, i_q: float, flux: float, u1: float,
+                       u2: float, y2: float, dt_load_hat: float) -> tuple[float, float]:
+        """Eqs. 6-7 with the rates over the period: rate(v) = r0 + N v, N = M / dt, from
+        i(k+1) = Phi i + M v + c. Two linear equations in (v_d, v_q):
+
+            rate_d(v) = u2
+            a (flux rate_q(v) + dL i_q rate_d(v)) - (b/j) y2 - (n_p/j) dT_L_hat = u1
+        """
+        m, dt, a = self.model, self.dt, self._a
+        dl = m.l_d - m.l_q
+        nxt = cm.apply(i_d, i_q, 0.0, 0.0)
+        r0d, r0q = (nxt[0] - i_d) / dt, (nxt[1] - i_q) / dt
+        ndd, ndq, nqd, nqq = (x / dt for x in cm.m)
+        # row 1: (ndd, ndq) v = u2 - r0d; row 2: (g1, g2) v = rhs2
+        g1 = a * (flux * nqd + dl * i_q * ndd)
+        g2 = a * (flux * nqq + dl * i_q * ndq)
+        rhs1 = u2 - r0d
+        rhs2 = (u1 + (m.b / m.j) * y2 + (m.n_p / m.j) * dt_load_hat
+                - a * (flux * r0q + dl * i_q * r0d))
+        det = ndd * g2 - ndq * g1  # the sampled decoupling matrix; flux's floor keeps it off 0
+        return (rhs1 * g2 - ndq * rhs2) / det, (ndd * rhs2 - g1 * rhs1) / det
 
     def _advance_model(self, w_ref: tuple[float, float, float], i_d_ref: float) -> None:
         """One explicit step of the reference model (eq. 11): the linear dynamics specified

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drive_hil.controller.laws.pmsm_sampled import CurrentMap
+
 
 def error_matrix(k_w1: float, k_w2: float, k_id: float) -> np.ndarray:
     """A_M of eq. 12."""
@@ -130,8 +132,12 @@ class FluxResistanceEstimator:
         self.r_hat, self.psi_hat = self.r0, self.psi0
 
     def update(self, i_q: float, i_d: float, v_q: float, v_d: float, omega_e: float,
-               dt: float) -> tuple[float, float]:
-        """Advance one period: measured currents at its start, the voltage held over it."""
+               dt: float, current_map: CurrentMap | None = None) -> tuple[float, float]:
+        """Advance one period: measured currents at its start, the voltage held over it.
+        ``current_map`` (the sampled plant's, drive_hil.controller.laws.pmsm_sampled):
+        given, the observer predicts the next sample on it and lets its error decay by
+        exp((A + G) dt), instead of an Euler step of eq. 18, whose R_s bias grows as the
+        period squared."""
         if self.i_q_hat is None:
             self.i_q_hat, self.i_d_hat = i_q, i_d
         g, l_d, l_q = self.gains, self.l_d, self.l_q
@@ -147,6 +153,13 @@ class FluxResistanceEstimator:
         if self.estimate_resistance:
             self.r_int -= g.k_ri * s_r * dt
             self.r_hat = self.r_int - g.k_rp * s_r
+        if current_map is not None:
+            # the model's next sample from the measured one, plus the observer's error
+            # decayed by A + G = diag(-r/l_q - g, -r/l_d - g)
+            pd, pq = current_map.apply(i_d, i_q, v_d, v_q)
+            self.i_q_hat = pq - math.exp(-(self.r_hat / l_q + g.g) * dt) * e_q
+            self.i_d_hat = pd - math.exp(-(self.r_hat / l_d + g.g) * dt) * e_d
+            return self._checked()
         # observer (eq. 18) with A + G = diag(-r/l_q - g, -r/l_d - g) on the error, its stiff
         # diagonal taken implicitly (backward Euler): stable at any control period
         aq = r / l_q + g.g
@@ -155,6 +168,9 @@ class FluxResistanceEstimator:
         fd = (v_d + omega_e * l_q * i_q) / l_d + g.g * i_d
         self.i_q_hat = (iqh + dt * fq) / (1.0 + dt * aq)
         self.i_d_hat = (idh + dt * fd) / (1.0 + dt * ad)
+        return self._checked()
+
+    def _checked(self) -> tuple[float, float]:
         if not (math.isfinite(self.r_hat) and math.isfinite(self.psi_hat)):
             self.diverged += 1
             self.reset()
