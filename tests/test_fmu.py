@@ -65,7 +65,7 @@ def test_the_reference_fmu_builds_for_fmi_3_and_agrees_with_fmi_2(fmu: Path, fmu
     assert fmpy.read_model_description(str(fmu3)).fmiVersion == "3.0"
     for name, path in (("2", fmu), ("3", fmu3)):
         rep = api.run_in_process("pmsm_seed_fmu", out=tmp_path / name,
-                                 overrides=[f'motor.fmu.path="{path}"', "run.duration_s=0.2"])
+                                 overrides=[f'motor.fmu.path="{path}"'])
         assert rep.passed, rep.problems
     a, b = np.load(tmp_path / "2" / "trace.npz"), np.load(tmp_path / "3" / "trace.npz")
     for column in a.files:
@@ -146,11 +146,38 @@ def test_the_reference_fmus_open_bridge_is_the_native_one_to_the_last_bit(fmu: P
             shutil.rmtree(unzipped, ignore_errors=True)
 
 
-def test_seed_001_on_the_fmu_is_the_native_run(tmp_path: Path) -> None:
-    """pmsm_seed_fmu against pmsm_seed: every trace column within 1e-9 (relative, 1e-12
-    absolute near zero), the estimates within 2 %."""
-    fmu_rep = api.run_in_process("pmsm_seed_fmu", out=tmp_path / "fmu")
-    native = api.run_in_process("pmsm_seed", out=tmp_path / "native")
+#: pmsm_seed's overrides that make it pmsm_seed_fmu's experiment at 1 kHz on the native plant
+SEED_AT_1KHZ = ["run.control_period_s=1e-3", "run.watchdog_periods=4", "plant.substeps=8",
+                'controller.discretization="sampled"', "controller.estimate.k_tp=2e-7",
+                "controller.estimate.k_ti=2e-5"]
+#: the MRAS gains pmsm_seed leaves to the law's defaults (MrasGains), written out
+SEED_MRAS = ["controller.estimate.k_tp=1e-6", "controller.estimate.k_ti=3e-4"]
+#: and pmsm_seed_fmu's that make it the paper's 0.1 ms experiment (pmsm_seed) on the FMU
+FMU_AT_10KHZ = ["run.control_period_s=1e-4", "run.watchdog_periods=20", "plant.substeps=2",
+                'controller.discretization="continuous"', *SEED_MRAS]
+
+
+def test_the_overrides_make_the_two_scenarios_one_experiment() -> None:
+    """Everything but the plant's kind is equal, so the comparisons below compare plants."""
+    from drive_hil.scenario import load_scenario
+
+    for fmu_sets, native_sets in (([], SEED_AT_1KHZ), (FMU_AT_10KHZ, SEED_MRAS)):
+        a = load_scenario("pmsm_seed_fmu", fmu_sets)
+        b = load_scenario("pmsm_seed", native_sets)
+        for part in ("run", "plant", "load", "reference", "controller", "criteria"):
+            assert getattr(a, part) == getattr(b, part), part
+
+
+@pytest.mark.parametrize(("fmu_sets", "native_sets"), [([], SEED_AT_1KHZ),
+                                                       (FMU_AT_10KHZ, SEED_MRAS)],
+                         ids=["1kHz", "the paper's 10kHz"])
+def test_seed_001_on_the_fmu_is_the_native_run(tmp_path: Path, fmu_sets: list[str],
+                                               native_sets: list[str]) -> None:
+    """pmsm_seed_fmu against the native plant: every trace column within 1e-9 (relative,
+    1e-12 absolute near zero), the estimates within 2 %: at 1 kHz (the scenario) and at the
+    paper's 0.1 ms (pmsm_seed itself)."""
+    fmu_rep = api.run_in_process("pmsm_seed_fmu", out=tmp_path / "fmu", overrides=fmu_sets)
+    native = api.run_in_process("pmsm_seed", out=tmp_path / "native", overrides=native_sets)
     assert fmu_rep.passed and native.passed, fmu_rep.problems
     a, b = np.load(tmp_path / "fmu" / "trace.npz"), np.load(tmp_path / "native" / "trace.npz")
     for name in b.files:
@@ -164,25 +191,22 @@ def test_seed_001_on_the_fmu_is_the_native_run(tmp_path: Path) -> None:
 @pytest.mark.skipif(not netns.available(), reason="no private network namespace")
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_drive_hil_run_on_the_fmu_passes(tmp_path: Path, mode: str) -> None:
-    """`drive-hil run` on the reference FMU: seed 001 in lockstep; in real time at 1 kHz (the
-    real-time scenario's gains for 1 ms, as tests/test_realtime.py uses them)."""
+    """`drive-hil run pmsm_seed_fmu`: seed 001 at 1 kHz on the reference FMU, in lockstep and
+    in real time, its estimates within 2 %."""
     from .helpers import skip_if_the_rig_overran
 
-    if mode == "lockstep":
-        args = ["pmsm_seed_fmu"]
-    else:
-        args = ["pmsm_realtime", "--set", 'motor.kind="fmu"', "--set",
-                'plant.safe_state="short"', "--set", "run.control_period_s=1e-3",
-                "--set", "controller.k_id=150", "--set", "controller.k_id0=5600",
-                "--set", "run.duration_s=1.5", "--set", "plant.max_current_a=65",
-                "--set", "run.watchdog_periods=40"]
     r = subprocess.run([*netns.unshare_argv(), sys.executable, "-m", "drive_hil.cli", "run",
-                        *args, "--no-plots", "--quiet", "--out", str(tmp_path)],
+                        "pmsm_seed_fmu", "--mode", mode, "--no-plots", "--quiet", "--out",
+                        str(tmp_path)],
                        capture_output=True, text=True, timeout=300, cwd=ROOT)
     rep = json.loads((tmp_path / "report.json").read_text())
     skip_if_the_rig_overran(rep)
     assert rep["passed"], (rep["problems"], r.stderr)
     assert rep["mode"] == mode and rep["datasheet"]["motor"]["kind"] == "fmu"
+    assert rep["control_period_s"] == 1e-3
+    assert {name for name in rep["estimates"]} == {"R_s", "psi_m", "T_L"}
+    for name, est in rep["estimates"].items():
+        assert est["rel_error"] < 0.02, (name, est)
 
 
 def _rewrite(fmu: Path, out: Path, pattern: str, new: str) -> Path:
@@ -284,7 +308,7 @@ def test_an_fmu_that_fails_mid_run_is_the_rigs_failure_with_its_records(
     assert rep["ended_by"] == "plant_error" and rep["exit_status"] == 3, rep.problems
     assert rep["failed_side"] == "rig"
     (line,) = [p for p in rep.problems if "plant failed" in p]
-    assert re.match(r"rig: the plant failed: the FMU's doStep at 0\.020\d* s failed", line), line
+    assert re.match(r"rig: the plant failed: the FMU's doStep at 0\.02\d* s failed", line), line
     assert not any(p.startswith("controller:") for p in rep.problems), rep.problems
     trace = np.load(tmp_path / "run" / "trace.npz")
     assert abs(trace["t"][-1] - 0.02) <= 1e-4 + 1e-12  # the rows up to the failure
