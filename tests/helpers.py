@@ -84,12 +84,14 @@ def skip_if_the_rig_overran(rep: dict[str, Any]) -> None:
 
 
 def run_example_controller(tmp_path: Any, scenario: str, sets: list[str],
-                           emulator_sets: tuple[str, ...] | list[str] = ()
+                           emulator_sets: tuple[str, ...] | list[str] = (),
+                           controller_prefix: tuple[str, ...] = ()
                            ) -> tuple[Any, dict[str, Any]]:
     """examples/python_controller (the DBC and `describe --json` of ``scenario`` with
     ``sets`` only) against `drive-hil emulator` alone (``sets`` and ``emulator_sets``), in a
     private network namespace; returns (the shell's CompletedProcess, report.json). The
-    shell prints "ctrl=C emu=E", both exit statuses."""
+    shell prints "ctrl=C emu=E", both exit statuses. ``controller_prefix`` runs the
+    controller under a command such as ``chrt -f 5``."""
     import json
     import shlex
     import subprocess
@@ -109,9 +111,10 @@ def run_example_controller(tmp_path: Any, scenario: str, sets: list[str],
     group = "239.74.163.2"
     emu = shlex.join([*cli, "emulator", scenario, *sets, *emulator_sets, "--bus",
                       f"udp_multicast:{group}", "--report", "--out", str(tmp_path / "run")])
-    ctrl = shlex.join([sys.executable, str(root / "examples" / "python_controller" /
-                                           "controller.py"), "--dbc", str(dbc), "--datasheet",
-                       str(sheet), "--interface", "udp_multicast", "--channel", group])
+    example = root / "examples" / "python_controller" / "controller.py"
+    ctrl = shlex.join([*controller_prefix, sys.executable, str(example), "--dbc", str(dbc),
+                       "--datasheet", str(sheet), "--interface", "udp_multicast",
+                       "--channel", group])
     script = f"{emu} & {ctrl}; c=$?; wait $!; e=$?; echo ctrl=$c emu=$e"
     r = subprocess.run([*netns.unshare_argv(), "sh", "-c", script], capture_output=True,
                        text=True, timeout=300, cwd=root)

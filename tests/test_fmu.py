@@ -272,6 +272,40 @@ def test_a_controller_written_from_the_docs_passes_on_the_fmu(tmp_path: Path) ->
     assert rep["passed"] is True and rep["datasheet"]["motor"]["kind"] == "fmu"
 
 
+@pytest.mark.netns
+@pytest.mark.skipif(not netns.available(), reason="no private network namespace")
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_the_docs_controller_runs_the_seed_experiment_on_the_fmu(tmp_path: Path,
+                                                                 mode: str) -> None:
+    """examples/python_controller on pmsm_seed_fmu at 1 kHz: it sizes its loops from the
+    period it learns, so it tracks seed 001's experiment on the FMU in both modes. It
+    estimates nothing, so the estimate criterion is lifted. In real time it runs at
+    SCHED_FIFO 5 below the rig's 10, as a controller on a shared host must: at the normal
+    scheduler beside two CPU burners it stalls for periods, and the verdict is then rightly
+    the controller's (docs/fmu.md)."""
+    from drive_hil.doctor import fifo_permitted
+
+    from .helpers import run_example_controller, skip_if_the_rig_overran
+
+    prefix: tuple[str, ...] = ()
+    if mode == "realtime":
+        permitted, why = fifo_permitted(5)
+        if not permitted or shutil.which("chrt") is None:
+            pytest.skip(f"a real-time controller needs SCHED_FIFO and chrt: {why or 'no chrt'}")
+        prefix = ("chrt", "-f", "5")
+    r, rep = run_example_controller(tmp_path, "pmsm_seed_fmu", [
+        "--set", f'run.mode="{mode}"', "--set", "criteria.estimate_rel_error=inf"],
+        controller_prefix=prefix)
+    skip_if_the_rig_overran(rep)
+    assert "ctrl=0 emu=0" in r.stdout, r.stdout + r.stderr
+    assert rep["passed"] is True, (rep["criteria"], rep["problems"])
+    assert rep["datasheet"]["motor"]["kind"] == "fmu"
+    assert rep["datasheet"]["timing"]["mode"] == mode
+    criteria = {c["name"]: c for c in rep["criteria"]}
+    assert criteria["speed_final_error_rpm"]["passed"] is True
+    assert criteria["speed_final_error_rpm"]["value"] < 1.0
+
+
 def test_doctor_measures_the_fmu_plants_floor() -> None:
     """`drive-hil doctor --fmu`: a Python deadline loop stepping the FMU each tick, per rate
     (its verdict is the host's: only its presence and its counts are checked)."""

@@ -8,10 +8,15 @@ nothing from drive-hil: python-can, cantools and autosar-e2e only.
     python controller.py --dbc drive.dbc --datasheet motor.json \\
         --interface udp_multicast --channel 239.74.163.2        # or socketcan / vcan0
 
-Field-oriented PI control: current loops at 2000 rad/s (k_p = L w_c, k_i = R w_c), a speed
-loop at 100 rad/s, the scenario's speed and i_d setpoints (a step). It learns the control
-period from EmulatorTiming before the first sample (never from a constant), answers a sample
-offered again with the same voltages (the lockstep rule), and stops on FINISHED or
+Field-oriented PI control: current loops at 2000 rad/s (k_p = L w_c, k_i = R w_c) with the
+rotation's voltages fed forward (the back-EMF and the cross-coupling, from the datasheet's
+parameters), a speed loop at 100 rad/s, the scenario's speed and i_d setpoints (a step). It
+learns the control period from EmulatorTiming before the first sample (never from a
+constant) and sizes its loops from it: at long periods the current loops slow to
+0.2 / period and the speed loop to a quarter of that, as a sampled PI needs. The voltage
+vector is turned to the middle of the period it acts in: half a period on in lockstep, one
+and a half in real time, where a command acts a period after its sample. It answers a
+sample offered again with the same voltages (the lockstep rule), and stops on FINISHED or
 SAFE_STATE.
 """
 
@@ -60,11 +65,17 @@ def main() -> int:
     states = {int(k): str(v) for k, v in msg["EmulatorStatus"]
               .get_signal_by_name("DriveState").choices.items()}
 
-    w_c = 2000.0
-    pi_d = pi(m["l_d"] * w_c, m["r_s"] * w_c, v_max)
-    pi_q = pi(m["l_q"] * w_c, m["r_s"] * w_c, v_max)
     k_t = 1.5 * m["n_p"] * m["psi_m"]  # torque constant of the amplitude-invariant transform
-    pi_w = pi(m["j"] * 100.0 / k_t * 2.0, m["j"] * 100.0 ** 2 / k_t, 10.0)
+    # a command acts at once in lockstep, a period after its sample in real time
+    advance = 1.5 if sheet["timing"]["mode"] == "realtime" else 0.5
+    loops = None  # the PIs, sized once the control period is known
+
+    def make_loops(dt: float):
+        w_c = min(2000.0, 0.2 / dt)  # current loops: w_c dt <= 0.2
+        w_s = min(100.0, w_c / 4.0)  # the speed loop well inside them
+        return (pi(m["l_d"] * w_c, m["r_s"] * w_c, v_max),
+                pi(m["l_q"] * w_c, m["r_s"] * w_c, v_max),
+                pi(m["j"] * w_s / k_t * 2.0, m["j"] * w_s ** 2 / k_t, 10.0))
     ref = sheet["reference"]  # the scenario's setpoints (a step here)
     w_ref = ref["speed_rpm"] * 2 * math.pi / 60
     i_d_ref = ref["i_d_a"]
@@ -83,6 +94,8 @@ def main() -> int:
                 continue  # a wrong CRC: never act on it
             if fid == timing_id:
                 dt = db.decode_message(fid - axis, bytes(data))["ControlPeriod"]
+                if loops is None:
+                    loops = make_loops(dt)
             elif fid == status_id:
                 state = states.get(int(db.decode_message(fid - axis, bytes(data),
                                                          decode_choices=False)["DriveState"]))
@@ -90,7 +103,7 @@ def main() -> int:
                     return 0
             elif fid == sample_id:
                 pending = db.decode_message(fid - axis, bytes(data))
-            elif fid == currents_id and pending is not None and dt is not None:
+            elif fid == currents_id and pending is not None and loops is not None:
                 cur = db.decode_message(fid - axis, bytes(data))
                 seq = int(pending["SampleSeq"])
                 if int(cur["SampleSeqLow"]) != seq % 16:
@@ -103,8 +116,12 @@ def main() -> int:
                     al, be = (2 * ia - ib - ic) / 3, (ib - ic) / math.sqrt(3)
                     i_d = al * math.cos(th) + be * math.sin(th)
                     i_q = -al * math.sin(th) + be * math.cos(th)
+                    pi_d, pi_q, pi_w = loops
                     i_q_ref = pi_w(w_ref - pending["RotorSpeed"], dt)
-                    u_d, u_q = pi_d(i_d_ref - i_d, dt), pi_q(i_q_ref - i_q, dt)
+                    w_e = m["n_p"] * pending["RotorSpeed"]
+                    u_d = pi_d(i_d_ref - i_d, dt) - w_e * m["l_q"] * i_q
+                    u_q = pi_q(i_q_ref - i_q, dt) + w_e * (m["l_d"] * i_d + m["psi_m"])
+                    th += m["n_p"] * pending["RotorSpeed"] * advance * dt
                     ua = u_d * math.cos(th) - u_q * math.sin(th)
                     ub_ = u_d * math.sin(th) + u_q * math.cos(th)
                     volts = (ua, -ua / 2 + ub_ * math.sqrt(3) / 2,
