@@ -74,7 +74,8 @@ class RunConfig:
     command_timeout_s: float = field(default=0.02, metadata=positive() | {"max": 60.0})
     #: consecutive periods without a valid command before the latched safe state
     watchdog_periods: int = field(default=20, metadata={"min": 1, "max": 2000})
-    #: longest wait for the first command (the controller may start after the emulator)
+    #: longest wait for the first command (the controller may start after the emulator);
+    #: under drive-hil run it counts from when both nodes are ready (its start gate)
     startup_timeout_s: float = field(default=15.0, metadata=positive() | {"max": 86400.0})
     #: longest total silence of the peer before a node gives up (the controller ends; the
     #: emulator in lockstep latches PEER_LOST)

@@ -21,6 +21,7 @@ import json
 import os
 import resource
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -179,6 +180,34 @@ def foreign_modules(role: str) -> list[str]:
         m == other or m.startswith(other + ".") or m.split(".")[0] in _FOREIGN))
 
 
+#: drive-hil run's start gate of a node it started, "READY_FD,GO_FD" (docs/timing.md)
+START_GATE_ENV = "DRIVE_HIL_START_GATE"
+
+
+def pass_start_gate() -> None:
+    """Under `drive-hil run`: tell run that this node is ready (imports done, bus open, plant
+    built) and wait until run lets both go. So run.startup_timeout_s counts from when both
+    nodes can talk: a loaded host that takes longer to start one node than the timeout never
+    makes a missing peer. Run closes the gate when both are ready, when either node has
+    ended, on a signal and at its wall timeout; its death closes it too. Alone: nothing."""
+    gate = os.environ.pop(START_GATE_ENV, "")
+    try:
+        ready, go = (int(fd) for fd in gate.split(","))
+        if not all(stat.S_ISFIFO(os.fstat(fd).st_mode) for fd in (ready, go)):
+            return  # not run's pipes: an inherited variable
+    except (ValueError, OSError):
+        return
+    try:
+        os.write(ready, b"r")
+        os.close(ready)
+        os.read(go, 1)  # EOF: run closed the gate (a signal meanwhile stays pending)
+    except OSError:
+        pass
+    finally:
+        with contextlib.suppress(OSError):
+            os.close(go)
+
+
 def _node_loop() -> Any:
     """The node's run loop: interruptible by the first signal, by none after it. In a
     process started without the CLI's node command (tests), the handlers come here."""
@@ -275,6 +304,7 @@ def run_emulator_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool,
             node = motors.emulator_node(sc, link, plant=plant, progress=progress,
                                         recorder=recorder)
             node.pending_signal = NODE.pending
+            pass_start_gate()
             with _node_loop():
                 result = node.run()
         finally:
@@ -367,6 +397,7 @@ def run_controller_process(sc: Scenario, spec: BusSpec, out: Path, lan: bool) ->
         try:
             node = motors.controller_node(sc, link)
             node.pending_signal = NODE.pending
+            pass_start_gate()
             with _node_loop():
                 result = node.run()
         finally:
@@ -506,9 +537,27 @@ class _Children:
         #: the reason for everything
         self.stopped: list[str] = []
         self._readers: list[threading.Thread] = []
+        #: the start gate (pass_start_gate): per node, the end run reads its "ready" from,
+        #: and the end run closes to let it go
+        self._ready: dict[str, int] = {}
+        self._go: dict[str, int] = {}
 
     def start(self, role: str, cmd: list[str], env: dict[str, str]) -> None:
-        proc = subprocess.Popen(cmd, env=env, preexec_fn=_node_child, stderr=subprocess.PIPE)
+        ready_r, ready_w = os.pipe()
+        go_r, go_w = os.pipe()
+        os.set_blocking(ready_r, False)
+        try:
+            proc = subprocess.Popen(cmd, env={**env, START_GATE_ENV: f"{ready_w},{go_r}"},
+                                    preexec_fn=_node_child, stderr=subprocess.PIPE,
+                                    pass_fds=(ready_w, go_r))
+        except BaseException:
+            for fd in (ready_r, go_w):
+                os.close(fd)
+            raise
+        finally:
+            os.close(ready_w)
+            os.close(go_r)
+        self._ready[role], self._go[role] = ready_r, go_w
         self.procs[role] = proc
         reader = threading.Thread(target=self._forward, args=(proc,), daemon=True)
         reader.start()
@@ -556,16 +605,42 @@ class _Children:
         self.signum = signum
         self.signal_all(signal.SIGTERM if signum == signal.SIGTERM else signal.SIGINT)
 
+    def _watch_gate(self) -> None:
+        """Open the start gate once every node is ready or has ended, or on a signal."""
+        for role, fd in list(self._ready.items()):
+            try:
+                os.read(fd, 1)
+            except BlockingIOError:
+                continue
+            os.close(fd)  # said ready (b"r"), or closed without it (it ended)
+            del self._ready[role]
+        if self.signum is not None or not self._ready:
+            self.open_gate()
+
+    def open_gate(self) -> None:
+        for role in list(self._go):
+            with contextlib.suppress(OSError):
+                os.close(self._go.pop(role))
+
+    def close_fds(self) -> None:
+        self.open_gate()
+        for role in list(self._ready):
+            with contextlib.suppress(OSError):
+                os.close(self._ready.pop(role))
+
     def wait(self, deadline: float) -> dict[str, int | None]:
         stop_at: float | None = None
         while True:
             if all(p.poll() is not None for p in self.procs.values()):
                 break
+            if self._go:
+                self._watch_gate()
             now = time.monotonic()
             if self.signum is not None and stop_at is None:
                 stop_at = now + GRACE_S
             if stop_at is None and now >= deadline:
                 self.timed_out = True
+                self.open_gate()
                 self.signal_all(signal.SIGTERM)
                 stop_at = now + GRACE_S
             if stop_at is not None and now >= stop_at:
@@ -660,6 +735,7 @@ def _run_nodes(kids: _Children, sc: Scenario, spec: BusSpec, out: Path, sets: li
         kids.signal_all(signal.SIGKILL)  # nothing outlives run, whatever happened
         for proc in kids.procs.values():
             proc.wait()
+        kids.close_fds()
         kids.join_readers()
     return codes
 
