@@ -83,6 +83,28 @@ def skip_if_the_rig_overran(rep: dict[str, Any]) -> None:
         pytest.skip(f"the host stalled the rig: {rig[0] if rig else 'rig_overrun'}")
 
 
+def signal_once_it_exists(proc: Any, path: Any, signum: int,
+                          target: Callable[[], int] | None = None,
+                          wait_s: float = 300.0) -> str:
+    """Wait (at most ``wait_s``) until ``path`` exists, send ``signum`` to the process
+    ``target`` names (default: ``proc``), and return ``proc``'s stderr once it has ended (two
+    minutes at most); ``proc`` never outlives this."""
+    import os
+    import time
+
+    try:
+        end = time.monotonic() + wait_s
+        while not path.exists() and time.monotonic() < end:
+            time.sleep(0.02)
+        os.kill(target() if target is not None else proc.pid, signum)
+        _, err = proc.communicate(timeout=120)
+        return str(err)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def run_example_controller(tmp_path: Any, scenario: str, sets: list[str],
                            emulator_sets: tuple[str, ...] | list[str] = (),
                            controller_prefix: tuple[str, ...] = ()

@@ -249,7 +249,8 @@ def test_ctrl_c_stops_a_sweep_keeps_what_ran_and_writes_the_summary(tmp_path: Pa
     """SIGINT once the first run has its report (an event): queued runs never start, the
     running one ends with its records, summary.csv has every row, exit 130."""
     import signal
-    import time
+
+    from .helpers import signal_once_it_exists
 
     out = tmp_path / "sw"
     proc = subprocess.Popen([str(DRIVE_HIL), "sweep", "pmsm_known", "--grid",
@@ -257,16 +258,7 @@ def test_ctrl_c_stops_a_sweep_keeps_what_ran_and_writes_the_summary(tmp_path: Pa
                              "run.duration_s=0.3", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=tmp_path)
-    try:
-        end = time.monotonic() + 300
-        while not (out / "seed=1" / "report.json").exists() and time.monotonic() < end:
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    err = signal_once_it_exists(proc, out / "seed=1" / "report.json", signal.SIGINT)
     assert proc.returncode == 130, err
     assert "sweep interrupted" in err and "Traceback" not in err
     import csv

@@ -101,7 +101,8 @@ def test_a_signal_while_a_node_waits_at_the_start_gate_ends_the_run(tmp_path: Pa
     still starting (for longer than run's grace before it kills): run opens the gate, the
     emulator ends as interrupted with its results written, exit 130, a report."""
     import signal
-    import time
+
+    from .helpers import signal_once_it_exists
 
     env = _slow_controller(tmp_path, 10.0)
     out = tmp_path / "run"
@@ -110,21 +111,15 @@ def test_a_signal_while_a_node_waits_at_the_start_gate_ends_the_run(tmp_path: Pa
                              "--out", str(out), "--no-plots", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=ROOT, env=env)
-    try:
-        end = time.monotonic() + 120
-        # the emulator's trace spool: it is built and at (or next to) the gate
-        while not (out / "trace.spool").exists() and time.monotonic() < end:
-            time.sleep(0.02)
-        # run itself, below unshare's shell: the process with run's command line
+
+    def run_itself() -> int:  # below unshare's shell: the process with run's command line
         (run,) = (int(d.name) for d in Path("/proc").iterdir() if d.name.isdigit()
                   and _cmdline(d).startswith(b"drive_hil.cli\0run\0")
                   and str(out).encode() in _cmdline(d))
-        os.kill(run, signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        return run
+
+    # the emulator's trace spool: it is built and at (or next to) the gate
+    err = signal_once_it_exists(proc, out / "trace.spool", signal.SIGINT, run_itself, 120)
     assert proc.returncode == 130, err
     rep = json.loads((out / "report.json").read_text())
     assert rep["ended_by"] == "interrupted" and "Traceback" not in err, err
