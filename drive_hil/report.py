@@ -317,6 +317,29 @@ def verdict_first(report: dict[str, Any]) -> dict[str, Any]:
 RIG_ENDINGS = ("rig_overrun", "record_error", "plant_error")
 
 
+def late_sample_problems(sc: Scenario, emu: EmulatorSummary,
+                         ctrl: ControllerSummary | None) -> list[str]:
+    """Real time: samples whose answers could not be on time through no fault of the
+    controller's. The emulator published them late (``emulator_misses``), or, in a run
+    without injected faults, they reached drive-hil's controller late by their kernel
+    receive stamps (its cycle monitors' ``late``: the host delivered them late)."""
+    if sc.run.mode != "realtime":
+        return []
+    out = []
+    rig_late = int(emu["commands"].get("emulator_misses", 0))
+    if rig_late:
+        out.append(f"rig: {rig_late} sample(s) published late, their commands missing their "
+                   "ticks (emulator.commands.emulator_misses)")
+    if ctrl is not None and not sc.faults:
+        delivered_late = sum(int(m.get("late", 0)) for m in (ctrl.get("timing") or {}).values()
+                             if m.get("cycle_s") == sc.run.control_period_s)
+        if delivered_late:
+            out.append(f"bus: {delivered_late} sensor frame(s) reached the controller late by "
+                       "their kernel receive stamps (controller.timing: the host delivered "
+                       "them late)")
+    return out
+
+
 def judged_problems(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary | None,
                     run_problems: list[str], criteria: list[dict[str, Any]],
                     controller_expected: bool) -> tuple[list[str], list[str]]:
@@ -331,6 +354,14 @@ def judged_problems(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary 
         # controller's
         not_judged = [p for p in problems if side_of(p) == CONTROLLER]
         problems = [p for p in problems if side_of(p) != CONTROLLER]
+        not_judged += [f"criterion {c['name']}" for c in criteria if not c["passed"]]
+    elif (late := late_sample_problems(sc, emu, ctrl)) and (
+            any(side_of(p) == CONTROLLER for p in problems)
+            or any(not c["passed"] for c in criteria)):
+        # a failure after samples the controller could not answer on time: what would blame
+        # the controller is not judged, and the verdict names who was late
+        not_judged = [p for p in problems if side_of(p) == CONTROLLER]
+        problems = [*late, *(p for p in problems if side_of(p) != CONTROLLER)]
         not_judged += [f"criterion {c['name']}" for c in criteria if not c["passed"]]
     return problems, not_judged
 

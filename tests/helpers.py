@@ -81,6 +81,12 @@ def skip_if_the_rig_overran(rep: dict[str, Any]) -> None:
     if rep.get("ended_by") == "rig_overrun":
         rig = [p for p in rep.get("problems", []) if p.startswith("rig:")]
         pytest.skip(f"the host stalled the rig: {rig[0] if rig else 'rig_overrun'}")
+    # samples the rig published late, or the host delivered late: the run says so
+    # (report.late_sample_problems) and judges nothing that would blame the controller
+    late = [p for p in rep.get("problems", [])
+            if "published late" in p or "reached the controller late" in p]
+    if late and rep.get("failed_side") in ("rig", "bus"):
+        pytest.skip(f"the host delayed samples: {late[0]}")
 
 
 def signal_once_it_exists(proc: Any, path: Any, signum: int,

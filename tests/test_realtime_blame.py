@@ -113,3 +113,62 @@ def test_a_late_controller_is_still_counted() -> None:
     s = res.summary()
     assert s["emulator_late_ticks"] == 0
     assert s["commands"]["late"] > 0.9 * res.cycles
+
+
+def _late_case(mode: str = "realtime", faults: str | None = None, emulator_misses: int = 0,
+               delivered_late: int = 0) -> tuple:  # type: ignore[type-arg]
+    sets = [f'run.mode="{mode}"', "run.control_period_s=1e-3"]
+    if faults:
+        sets.append(f"faults={faults}")
+    sc = load_scenario("pmsm_known", sets)
+    emu = {"commands": {"late": 1, "emulator_misses": emulator_misses}}
+    ctrl = {"timing": {"EncoderSample": {"cycle_s": 1e-3, "late": delivered_late},
+                       "EmulatorStatus": {"cycle_s": 0.01, "late": 5}}}
+    return sc, emu, ctrl
+
+
+def test_samples_the_controller_could_not_answer_on_time_name_who_was_late() -> None:
+    """report.late_sample_problems: the rig's late samples are the rig's; sensor frames that
+    reached the controller late by their kernel stamps are the bus's (the host's), unless the
+    scenario injects faults; the status frames' monitors do not count; lockstep has none."""
+    from drive_hil.report import late_sample_problems
+
+    assert late_sample_problems(*_late_case()) == []
+    assert late_sample_problems(*_late_case("lockstep", emulator_misses=1,
+                                            delivered_late=1)) == []
+    (rig,) = late_sample_problems(*_late_case(emulator_misses=2))
+    assert rig.startswith("rig: 2 sample(s) published late")
+    (bus,) = late_sample_problems(*_late_case(delivered_late=3))
+    assert bus.startswith("bus: 3 sensor frame(s) reached the controller late")
+    drop = '[{kind="drop", target="sensor", start_s=0.1, probability=0.1}]'
+    assert late_sample_problems(*_late_case(faults=drop, delivered_late=3)) == []
+
+
+def test_a_failure_after_late_samples_is_not_judged_against_the_controller(
+        monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """report.judged_problems: failed criteria and the controller's lines after samples the
+    controller could not answer on time move to not_judged, and the late lines name the side;
+    a run that passes gets no such line; without late samples the failure stays the
+    controller's."""
+    from drive_hil import report
+
+    for name in ("problems_of", "second_senders", "saturation_problems", "period_problems"):
+        monkeypatch.setattr(report, name, lambda *a, **k: [])
+    failed = [{"name": "speed_final_error_rpm", "passed": False}]
+    ok = [{"name": "speed_final_error_rpm", "passed": True}]
+    sc, emu, ctrl = _late_case(emulator_misses=1)
+    problems, not_judged = report.judged_problems(sc, emu, ctrl, [], failed, True)
+    assert [report.side_of(p) for p in problems] == ["rig"]
+    assert report.failed_side(problems) == "rig"
+    assert not_judged == ["criterion speed_final_error_rpm"]
+    problems, not_judged = report.judged_problems(sc, emu, ctrl, [], ok, True)
+    assert (problems, not_judged) == ([], [])
+    sc, emu, ctrl = _late_case(delivered_late=1)
+    problems, not_judged = report.judged_problems(
+        sc, emu, ctrl, ["controller: the emulator ended in its safe state"], ok, True)
+    assert report.failed_side(problems) == "bus"
+    assert not_judged == ["controller: the emulator ended in its safe state"]
+    sc, emu, ctrl = _late_case()
+    problems, not_judged = report.judged_problems(sc, emu, ctrl, [], failed, True)
+    assert (problems, not_judged) == ([], [])
+    assert report.failed_side(problems) == "controller"
