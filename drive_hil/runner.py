@@ -180,7 +180,7 @@ def foreign_modules(role: str) -> list[str]:
         m == other or m.startswith(other + ".") or m.split(".")[0] in _FOREIGN))
 
 
-#: drive-hil run's start gate of a node it started, "READY_FD,GO_FD" (docs/timing.md)
+#: drive-hil run's start gate of a node it started, "READY_FD,GO_FD" (docs/protocol.md)
 START_GATE_ENV = "DRIVE_HIL_START_GATE"
 
 
