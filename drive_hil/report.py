@@ -355,9 +355,12 @@ def judged_problems(sc: Scenario, emu: EmulatorSummary, ctrl: ControllerSummary 
         not_judged = [p for p in problems if side_of(p) == CONTROLLER]
         problems = [p for p in problems if side_of(p) != CONTROLLER]
         not_judged += [f"criterion {c['name']}" for c in criteria if not c["passed"]]
-    elif (late := late_sample_problems(sc, emu, ctrl)) and (
-            any(side_of(p) == CONTROLLER for p in problems)
-            or any(not c["passed"] for c in criteria)):
+    elif ((late := late_sample_problems(sc, emu, ctrl))
+          # a controller process that died or wrote nothing is the controller's, late or not
+          and not any(side_of(p) == CONTROLLER for p in run_problems)
+          and (ctrl is not None or not controller_expected)
+          and (any(side_of(p) == CONTROLLER for p in problems)
+               or any(not c["passed"] for c in criteria))):
         # a failure after samples the controller could not answer on time: what would blame
         # the controller is not judged, and the verdict names who was late
         not_judged = [p for p in problems if side_of(p) == CONTROLLER]

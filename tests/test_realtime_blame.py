@@ -149,7 +149,7 @@ def test_a_failure_after_late_samples_is_not_judged_against_the_controller(
     """report.judged_problems: failed criteria and the controller's lines after samples the
     controller could not answer on time move to not_judged, and the late lines name the side;
     a run that passes gets no such line; without late samples the failure stays the
-    controller's."""
+    controller's, and so is a controller process that died."""
     from drive_hil import report
 
     for name in ("problems_of", "second_senders", "saturation_problems", "period_problems"):
@@ -164,10 +164,15 @@ def test_a_failure_after_late_samples_is_not_judged_against_the_controller(
     problems, not_judged = report.judged_problems(sc, emu, ctrl, [], ok, True)
     assert (problems, not_judged) == ([], [])
     sc, emu, ctrl = _late_case(delivered_late=1)
-    problems, not_judged = report.judged_problems(
-        sc, emu, ctrl, ["controller: the emulator ended in its safe state"], ok, True)
+    safe = "controller: the emulator ended in its safe state"
+    monkeypatch.setattr(report, "problems_of", lambda *a, **k: [safe])
+    problems, not_judged = report.judged_problems(sc, emu, ctrl, [], ok, True)
     assert report.failed_side(problems) == "bus"
-    assert not_judged == ["controller: the emulator ended in its safe state"]
+    assert not_judged == [safe]
+    monkeypatch.setattr(report, "problems_of", lambda *a, **k: [])
+    died = "controller: controller process was killed by SIGKILL"
+    problems, _ = report.judged_problems(sc, emu, ctrl, [died], failed, True)
+    assert problems == [died]  # a death is the controller's, late samples or not
     sc, emu, ctrl = _late_case()
     problems, not_judged = report.judged_problems(sc, emu, ctrl, [], failed, True)
     assert (problems, not_judged) == ([], [])
